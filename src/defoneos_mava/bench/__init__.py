@@ -1,0 +1,1 @@
+"""Benchmarks: ``python -m defoneos_mava.bench physics ...`` (results under benchmarks/)."""

@@ -1,0 +1,105 @@
+"""``python -m defoneos_mava.bench physics [options]``: run a benchmark, print a table and
+write ``benchmarks/<name>-<machine>.json``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import UserError, exit_on_user_error
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError("expected positive integers")
+    return values
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m defoneos_mava.bench", description=__doc__)
+    sub = p.add_subparsers(dest="bench", required=True)
+    ph = sub.add_parser("physics", help="physics ticks: drone-ticks/s for both backends")
+    ph.add_argument("--backends", default="jax,mjx", help="comma list of jax, mjx")
+    ph.add_argument("--airframe", default="strix")
+    ph.add_argument("--drones", type=_ints, default=[1, 16, 32], help="drones per world")
+    ph.add_argument("--total", type=_ints, default=[4096], help="drones in flight (worlds = total / drones)")
+    ph.add_argument("--mjx-max-total", type=int, default=4096, help="cap on drones in flight for mjx")
+    ph.add_argument("--ticks", type=int, default=20, help="ticks per timed call")
+    ph.add_argument("--substeps", type=int, default=10)
+    ph.add_argument("--unroll", choices=["off", "on", "both"], default="off")
+    ph.add_argument("--repeats", type=int, default=5)
+    ph.add_argument("--output", type=Path, default=Path("benchmarks"))
+    ph.add_argument("--machine", default=None, help="name in the output file (default: detected)")
+    return p
+
+
+def run_physics(args: argparse.Namespace) -> dict:
+    from . import physics
+    from .common import environment_record, git_commit, machine_name, peak_memory_bytes
+
+    backends = [b for b in args.backends.split(",") if b]
+    for b in backends:
+        if b not in ("jax", "mjx"):
+            raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax and/or mjx")
+    unrolls = {"off": [False], "on": [True], "both": [False, True]}[args.unroll]
+    rows = []
+    for total in args.total:
+        for drones in args.drones:
+            worlds = max(1, total // drones)
+            for backend in backends:
+                if backend == "mjx" and drones * worlds > args.mjx_max_total:
+                    continue
+                for unroll in unrolls if backend == "jax" else [False]:
+                    row = physics.measure(backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats)
+                    rows.append(row)
+                    print(
+                        f"{backend:4s} unroll={str(unroll):5s} drones/world={drones:3d} worlds={worlds:8d} "
+                        f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
+                        f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
+                        flush=True,
+                    )
+    # MJX-to-JAX ratio at matched sizes.
+    ratios = []
+    for r in rows:
+        if r["backend"] != "mjx":
+            continue
+        for j in rows:
+            if j["backend"] == "jax" and not j["unroll"] and (j["drones_per_world"], j["worlds"]) == (r["drones_per_world"], r["worlds"]):
+                ratios.append({"drones_per_world": r["drones_per_world"], "worlds": r["worlds"], "jax_over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"]})
+    for q in ratios:
+        print(f"jax/mjx throughput at {q['drones_per_world']} drones x {q['worlds']} worlds: {q['jax_over_mjx']:.1f}x")
+    machine = args.machine or machine_name()
+    result = {
+        "benchmark": "physics",
+        "unit": "drone-ticks/s (one drone, one 50 ms tick, controller and all substeps)",
+        "machine": machine,
+        "commit": git_commit(Path.cwd()),
+        "environment": environment_record(),
+        "peak_memory_bytes": peak_memory_bytes(),
+        "rows": rows,
+        "jax_over_mjx": ratios,
+    }
+    args.output.mkdir(parents=True, exist_ok=True)
+    out = args.output / f"physics-{machine}.json"
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out)
+    print(f"wrote {out}")
+    return result
+
+
+@exit_on_user_error
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    if args.bench == "physics":
+        run_physics(args)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,232 @@
+"""The simulator: static config, traced parameters, initial states and the tick function.
+
+``make_step(config, airframes)`` returns a pure ``step(params, state, command, key) -> state``
+that advances one world by one control tick (``params.dt``, 50 ms by default): the slow
+disturbances once, then ``config.substeps`` physics substeps (controller, motors, forces,
+integration, ground, battery) in a ``lax.fori_loop``, then collisions. Batch over worlds with
+``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+from ..errors import UserError
+from ..struct import pytree_dataclass, replace
+from . import controller as ctl
+from . import dynamics as dyn
+from . import math3d as m3
+from .airframe import AirframeParams, AirframeSpec, airframe_params, load_airframe
+from .collision import collisions
+from .environment import EnvironmentParams, SensorParams, advance_disturbances, calm_environment, perfect_sensors, wind_at
+from .math3d import Vec
+from .state import ControllerState, DroneState, battery_dead, zeros_state
+
+ActionMode = Literal["velocity", "ctbr"]
+Backend = Literal["jax", "mjx"]
+Integrator = Literal["euler", "rk4"]
+
+MIN_PHYSICS_HZ = 200.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Compile-time choices. Changing any of these recompiles; everything else is data."""
+
+    n_drones: int
+    substeps: int = 10
+    integrator: Integrator = "euler"
+    action_mode: ActionMode = "velocity"
+    backend: Backend = "jax"
+    collisions: bool = True
+    unroll: bool = False  # unroll the substep loop (measure before turning on)
+
+    def __post_init__(self) -> None:
+        if self.n_drones < 1:
+            raise UserError("n_drones must be >= 1", field="n_drones")
+        if self.substeps < 1:
+            raise UserError("substeps must be >= 1", field="substeps")
+        for name, allowed in (
+            ("integrator", ("euler", "rk4")),
+            ("action_mode", ("velocity", "ctbr")),
+            ("backend", ("jax", "mjx")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise UserError(f"{getattr(self, name)!r} is not one of {allowed}", field=name)
+        if self.backend == "mjx" and self.integrator != "euler":
+            raise UserError("the mjx backend integrates with MuJoCo's Euler only", field="integrator", fix="use integrator='euler'")
+
+
+@pytree_dataclass
+class SimParams:
+    airframe: AirframeParams
+    controller: ctl.ControllerParams
+    environment: EnvironmentParams
+    sensors: SensorParams
+    dt: jax.Array  # () control tick, s
+
+
+def resolve_airframes(airframes: str | AirframeSpec | Sequence[str | AirframeSpec], n_drones: int) -> list[AirframeSpec]:
+    items = [airframes] if isinstance(airframes, (str, AirframeSpec)) else list(airframes)
+    specs = [a if isinstance(a, AirframeSpec) else load_airframe(a) for a in items]
+    if len(specs) == 1:
+        specs = specs * n_drones
+    if len(specs) != n_drones:
+        raise UserError(f"got {len(specs)} airframes for {n_drones} drones", field="airframes", fix="give one, or one per drone")
+    return specs
+
+
+def make_params(
+    config: SimConfig,
+    airframes: str | AirframeSpec | Sequence[str | AirframeSpec],
+    *,
+    environment: EnvironmentParams | None = None,
+    sensors: SensorParams | None = None,
+    dt: float = 0.05,
+) -> SimParams:
+    specs = resolve_airframes(airframes, config.n_drones)
+    if dt / config.substeps > 1.0 / MIN_PHYSICS_HZ + 1e-12:
+        raise UserError(
+            f"physics rate {config.substeps / dt:.0f} Hz is below {MIN_PHYSICS_HZ:.0f} Hz",
+            field="substeps",
+            fix=f"use substeps >= {math.ceil(dt * MIN_PHYSICS_HZ)} for a {dt * 1000:.0f} ms tick",
+        )
+    return SimParams(
+        airframe=airframe_params(specs),
+        controller=ctl.controller_params([s.controller for s in specs]),
+        environment=environment if environment is not None else calm_environment(),
+        sensors=sensors if sensors is not None else perfect_sensors(),
+        dt=jnp.float32(dt),
+    )
+
+
+def hover_rotor_speed(af: AirframeParams) -> jax.Array:
+    return jnp.sqrt(af.mass * dyn.GRAVITY / (4.0 * af.kf))
+
+
+def init_state(params: SimParams, pos: jax.Array, yaw: jax.Array | None = None, *, airborne: bool = True) -> DroneState:
+    """Drones at rest at ``pos`` (D, 3): airborne ones spinning at hover speed, grounded ones still."""
+    af = params.airframe
+    n = pos.shape[0]
+    s = zeros_state(n)
+    yaw = jnp.zeros((n,), jnp.float32) if yaw is None else jnp.asarray(yaw, jnp.float32)
+    zero = jnp.zeros_like(yaw)
+    speed = hover_rotor_speed(af) if airborne else jnp.zeros((n,), jnp.float32)
+    return replace(
+        s,
+        pos=jnp.asarray(pos, jnp.float32),
+        quat=m3.quat_from_euler_array(zero, zero, yaw),
+        rotor_speed=jnp.broadcast_to(speed[:, None], (n, 4)).astype(jnp.float32),
+        voltage=dyn.open_circuit_voltage(af, s.soc),
+    )
+
+
+# Structure-of-arrays views used inside the physics loop (see math3d).
+
+
+def state_to_soa(s: DroneState) -> DroneState:
+    s = m3.split_fields(s, DroneState.VECTOR_FIELDS)
+    return replace(s, ctrl=m3.split_fields(s.ctrl, ControllerState.VECTOR_FIELDS))
+
+
+def state_from_soa(s: DroneState) -> DroneState:
+    s = m3.stack_fields(s, DroneState.VECTOR_FIELDS)
+    return replace(s, ctrl=m3.stack_fields(s.ctrl, ControllerState.VECTOR_FIELDS))
+
+
+def airframe_to_soa(af: AirframeParams) -> AirframeParams:
+    af = m3.split_fields(af, AirframeParams.VECTOR_FIELDS)
+    # mixer[j] is column j (rotor thrust per unit of wrench component j), a Vec over rotors.
+    return replace(af, mixer=Vec(*(Vec.of(af.mixer[..., j]) for j in range(4))))
+
+
+Integrate = Callable[[SimParams, DroneState, dyn.Forces, jax.Array, Vec], DroneState]
+
+
+def _integrate_jax(config: SimConfig) -> Integrate:
+    if config.integrator == "rk4":
+        return lambda p, s, fr, h, wind: dyn.integrate_rk4(p.airframe, s, h, p.environment.air_density, wind)
+    return lambda p, s, fr, h, wind: dyn.integrate_euler(p.airframe, s, fr, h)
+
+
+def rotor_targets(config: SimConfig, p: SimParams, s: DroneState, command: Vec, h: jax.Array) -> tuple[Vec, DroneState]:
+    """Run the controller cascade: rotor-speed targets and the updated controller state."""
+    af, cp = p.airframe, p.controller
+    airborne = s.pos.z < -1e-3
+    f_max = af.kf * af.max_rotor_speed**2
+    vel_int = s.ctrl.vel_int
+    if config.action_mode == "velocity":
+        thr_hover = ctl.hover_thrust(cp, af.mass, 4.0 * f_max)
+        vel_sp = Vec(command[0], command[1], command[2])
+        thr_sp, vel_int = ctl.velocity_control(cp, vel_sp, s.vel, s.accel, vel_int, thr_hover, airborne, h)
+        # PX4 offboard velocity + yaw rate: the yaw setpoint is the current heading.
+        cos_yaw, sin_yaw = m3.heading(s.quat)
+        q_sp = ctl.thrust_to_attitude(thr_sp, cos_yaw, sin_yaw)
+        collective = thr_sp.norm()
+        rate_sp = ctl.attitude_control(cp, s.quat, q_sp, command[3])
+    else:
+        collective = command[0]
+        rate_sp = m3.clip(Vec(command[1], command[2], command[3]), -cp.rate_max, cp.rate_max)
+    torque, rate_int = ctl.rate_control(cp, rate_sp, s.omega, s.ang_accel, s.ctrl.rate_int, airborne, h)
+    f_target = ctl.allocate(af.mixer, af.torque_scale, f_max, collective, torque)
+    dead = s.crashed | battery_dead(s.soc, s.voltage, af.cells, af.cell_v_cutoff)
+    limit = jnp.where(dead, 0.0, dyn.max_rotor_speed_available(af, s.voltage))
+    target = f_target.map(lambda f: jnp.minimum(jnp.sqrt(f / af.kf), limit))
+    return target, replace(s, ctrl=replace(s.ctrl, vel_int=vel_int, rate_int=rate_int))
+
+
+def clip_command(config: SimConfig, command: jax.Array) -> jax.Array:
+    if config.action_mode == "velocity":
+        return ctl.clip_velocity_command(command)
+    return command.at[..., 0].set(jnp.clip(command[..., 0], 0.0, 1.0))
+
+
+StepFn = Callable[[SimParams, DroneState, jax.Array, jax.Array], DroneState]
+
+
+def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | AirframeSpec] | None = None) -> StepFn:
+    """Build the tick function for ``config``. The mjx backend needs the airframes (its MJCF)."""
+    if config.backend == "mjx":
+        if airframes is None:
+            raise UserError("the mjx backend needs the airframes to build its MJCF", field="airframes")
+        from .mjx_backend import make_mjx_integrator
+
+        integrate = make_mjx_integrator(config, resolve_airframes(airframes, config.n_drones))
+    else:
+        integrate = _integrate_jax(config)
+
+    def step(params: SimParams, state: DroneState, command: jax.Array, key: jax.Array) -> DroneState:
+        env = params.environment
+        h = params.dt / config.substeps
+        state = advance_disturbances(env, state, key, params.dt)
+        wind = Vec.of(wind_at(env, state))
+        cmd = Vec.of(clip_command(config, command))
+        af = airframe_to_soa(params.airframe)
+        p = replace(params, airframe=af, controller=m3.split_fields(params.controller, ctl.ControllerParams.VECTOR_FIELDS))
+        # Loop invariants, computed once per tick rather than every substep.
+        alpha_up = 1.0 - jnp.exp(-h / af.tau_up)
+        alpha_down = 1.0 - jnp.exp(-h / af.tau_down)
+        inv_disc_speed = 1.0 / jnp.sqrt(2.0 * env.air_density * af.rotor_area)
+
+        def substep(_: int, s: DroneState) -> DroneState:
+            target, s = rotor_targets(config, p, s, cmd, h)
+            fr = dyn.forces(af, env.air_density, s, wind)
+            s = integrate(p, s, fr, h, wind)
+            s = dyn.ground_contact(af, s)
+            soc, voltage = dyn.battery_step(af, s.soc, dyn.electrical_power(af, fr.rotor_thrust, inv_disc_speed), h)
+            return replace(s, soc=soc, voltage=voltage, rotor_speed=dyn.motor_step(s.rotor_speed, target, alpha_up, alpha_down))
+
+        soa = jax.lax.fori_loop(0, config.substeps, substep, state_to_soa(state), unroll=config.unroll)
+        state = state_from_soa(soa)
+        if config.collisions and config.n_drones > 1:
+            hit = collisions(state.pos, params.airframe.collision_radius, jnp.ones_like(state.crashed))
+            state = replace(state, crashed=state.crashed | hit)
+        return state
+
+    return step
