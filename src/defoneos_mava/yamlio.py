@@ -65,8 +65,10 @@ def _nearest_line(lines: dict[FieldPath, int], loc: FieldPath) -> int | None:
     return None
 
 
-def _fix_for(error: dict[str, Any]) -> str:
+def _fix_for(error: dict[str, Any]) -> str | None:
     kind = error["type"]
+    if kind == "value_error":
+        return None  # our validators' messages already say what to change
     if kind == "extra_forbidden":
         return "remove this key or correct its spelling"
     if kind == "missing":
@@ -89,7 +91,7 @@ def validate(model: type[M], data: Any, *, file: str | Path, lines: dict[FieldPa
         first = err.errors()[0]
         loc = tuple(first["loc"])
         field = ".".join(str(p) for p in loc) or "(top level)"
-        message = first["msg"]
+        message = first["msg"].removeprefix("Value error, ")
         if first["type"] not in ("missing",) and "input" in first and not isinstance(first["input"], dict):
             message += f" (got {first['input']!r})"
         raise UserError(message, file=file, line=_nearest_line(lines, loc), field=field, fix=_fix_for(first)) from None

@@ -75,7 +75,7 @@ class AirframeSpec(_Strict):
     description: str = ""
     mass: float = Field(gt=0, le=1000, description="kg")
     inertia: tuple[float, float, float] = Field(description="kg m^2, Ixx Iyy Izz (principal, FRD)")
-    rotors: tuple[RotorSpec, RotorSpec, RotorSpec, RotorSpec]
+    rotors: list[RotorSpec]
     thrust_coefficient: float = Field(gt=0, le=1.0, description="N/(rad/s)^2")
     max_rotor_speed: float = Field(gt=0, le=20000, description="rad/s")
     yaw_moment_coefficient: float = Field(gt=0, le=1.0, description="m (yaw torque per N thrust)")
@@ -101,6 +101,16 @@ class AirframeSpec(_Strict):
             raise ValueError("moments violate the triangle inequality (not a physical body)")
         return value
 
+    @pydantic.field_validator("rotors")
+    @classmethod
+    def _quadrotor(cls, value: list[RotorSpec]) -> list[RotorSpec]:
+        if len(value) != 4:
+            raise ValueError(f"a quadrotor has exactly 4 rotors, this lists {len(value)}")
+        spins = sorted(r.direction for r in value)
+        if spins != ["ccw", "ccw", "cw", "cw"]:
+            raise ValueError("two rotors must spin cw and two ccw, or yaw cannot be controlled")
+        return value
+
     @pydantic.field_validator("drag_rotor", "drag_quadratic")
     @classmethod
     def _non_negative(cls, value: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -116,18 +126,26 @@ class AirframeSpec(_Strict):
             raise ValueError(f"unknown PX4 parameter(s) {unknown}; known: {sorted(PX4_DEFAULTS)}")
         return value
 
-    @model_validator(mode="after")
-    def _can_hover(self) -> "AirframeSpec":
-        if self.motor_time_constant_down < self.motor_time_constant_up * 0.5:
-            raise ValueError("motor_time_constant_down is implausibly short against _up")
-        max_thrust = 4 * self.thrust_coefficient * self.max_rotor_speed**2
-        ratio = max_thrust / (self.mass * GRAVITY)
-        if ratio < 1.2:
-            raise ValueError(
-                f"thrust-to-weight {ratio:.2f} is below 1.2: raise max_rotor_speed or "
-                "thrust_coefficient, or lower mass"
-            )
-        return self
+    @pydantic.field_validator("max_rotor_speed")
+    @classmethod
+    def _can_hover(cls, value: float, info: pydantic.ValidationInfo) -> float:
+        mass, kf = info.data.get("mass"), info.data.get("thrust_coefficient")
+        if mass is not None and kf is not None:
+            ratio = 4 * kf * value**2 / (mass * GRAVITY)
+            if ratio < 1.2:
+                raise ValueError(
+                    f"thrust-to-weight {ratio:.2f} is below 1.2, so it cannot fly; raise "
+                    "max_rotor_speed or thrust_coefficient, or lower mass"
+                )
+        return value
+
+    @pydantic.field_validator("motor_time_constant_down")
+    @classmethod
+    def _plausible_spin_down(cls, value: float, info: pydantic.ValidationInfo) -> float:
+        up = info.data.get("motor_time_constant_up")
+        if up is not None and value < 0.5 * up:
+            raise ValueError("motor_time_constant_down is implausibly short against motor_time_constant_up")
+        return value
 
     @property
     def max_rotor_thrust(self) -> float:

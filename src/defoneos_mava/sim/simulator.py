@@ -212,7 +212,8 @@ def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | 
         # Loop invariants, computed once per tick rather than every substep.
         alpha_up = 1.0 - jnp.exp(-h / af.tau_up)
         alpha_down = 1.0 - jnp.exp(-h / af.tau_down)
-        inv_disc_speed = 1.0 / jnp.sqrt(2.0 * env.air_density * af.rotor_area)
+        # (a vacuum, air_density = 0, is allowed in tests: rotors there make no thrust to pay for)
+        inv_disc_speed = 1.0 / jnp.sqrt(jnp.maximum(2.0 * env.air_density * af.rotor_area, 1e-9))
 
         def substep(_: int, s: DroneState) -> DroneState:
             target, s = rotor_targets(config, p, s, cmd, h)

@@ -38,3 +38,4 @@ controller:
   MC_PITCHRATE_P: 0.08
   MC_PITCHRATE_I: 0.12
   MC_PITCHRATE_D: 0.0015
+  MC_YAWRATE_P: 0.4             # more yaw authority per rad/s than the x500's default needs

@@ -1,0 +1,54 @@
+"""Shared helpers for the tests: build a simulator, fly it, and read results as numpy."""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from defoneos_mava.sim import simulator as sim  # noqa: E402
+
+AIRFRAMES = ["crazyflie", "strix"]
+
+
+class Flight:
+    """A jitted simulator for one world, flown tick by tick with a command schedule."""
+
+    def __init__(self, airframe: str = "strix", n_drones: int = 1, *, environment=None, sensors=None, **config) -> None:
+        self.config = sim.SimConfig(n_drones=n_drones, **config)
+        self.params = sim.make_params(self.config, airframe, environment=environment, sensors=sensors)
+        self.airframe = airframe
+        self._step = jax.jit(sim.make_step(self.config, airframe))
+
+    def start(self, pos=None, *, airborne: bool = True, yaw=None):
+        n = self.config.n_drones
+        if pos is None:
+            pos = [[0.0, 5.0 * i, -20.0] for i in range(n)]
+        return sim.init_state(self.params, jnp.asarray(pos, jnp.float32), yaw, airborne=airborne)
+
+    def fly(self, state, command: Callable[[int], np.ndarray] | np.ndarray, ticks: int, key: int = 0, record=None):
+        """Run ``ticks`` ticks; ``record(state)`` is collected after each tick."""
+        keys = jax.random.split(jax.random.PRNGKey(key), ticks)
+        out = []
+        for t in range(ticks):
+            cmd = command(t) if callable(command) else command
+            cmd = jnp.broadcast_to(jnp.asarray(cmd, jnp.float32), (self.config.n_drones, 4))
+            state = self._step(self.params, state, cmd, keys[t])
+            if record is not None:
+                out.append(np.asarray(record(state)))
+        return state, np.array(out)
+
+
+@pytest.fixture(params=AIRFRAMES)
+def airframe(request) -> str:
+    return request.param
