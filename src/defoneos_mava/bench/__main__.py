@@ -25,7 +25,8 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m defoneos_mava.bench", description=__doc__)
     sub = p.add_subparsers(dest="bench", required=True)
     ph = sub.add_parser("physics", help="physics ticks: drone-ticks/s for both backends")
-    ph.add_argument("--backends", default="jax,mjx", help="comma list of jax, mjx")
+    ph.add_argument("--backends", default="jax,mjx", help="comma list of jax, fused, mjx")
+    ph.add_argument("--blocks", type=_ints, default=[128], help="fused backend: drones per kernel program")
     ph.add_argument("--airframe", default="strix")
     ph.add_argument("--drones", type=_ints, default=[1, 16, 32], help="drones per world")
     ph.add_argument("--total", type=_ints, default=[4096], help="drones in flight (worlds = total / drones)")
@@ -45,8 +46,8 @@ def run_physics(args: argparse.Namespace) -> dict:
 
     backends = [b for b in args.backends.split(",") if b]
     for b in backends:
-        if b not in ("jax", "mjx"):
-            raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax and/or mjx")
+        if b not in ("jax", "fused", "mjx"):
+            raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax, fused and/or mjx")
     unrolls = {"off": [False], "on": [True], "both": [False, True]}[args.unroll]
     rows = []
     for total in args.total:
@@ -55,11 +56,16 @@ def run_physics(args: argparse.Namespace) -> dict:
             for backend in backends:
                 if backend == "mjx" and drones * worlds > args.mjx_max_total:
                     continue
-                for unroll in unrolls if backend == "jax" else [False]:
-                    row = physics.measure(backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats)
+                variants = [(u, 128) for u in unrolls] if backend == "jax" else [(False, b) for b in args.blocks] if backend == "fused" else [(False, 128)]
+                for unroll, block in variants:
+                    try:
+                        row = physics.measure(backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats, block)
+                    except Exception as err:  # a backend that fails to compile here is reported, not fatal
+                        print(f"{backend} drones/world={drones} worlds={worlds}: FAILED {type(err).__name__}: {str(err)[:2000]}", flush=True)
+                        continue
                     rows.append(row)
                     print(
-                        f"{backend:4s} unroll={str(unroll):5s} drones/world={drones:3d} worlds={worlds:8d} "
+                        f"{backend:5s} unroll={str(unroll):5s} block={block:4d} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
                         flush=True,
@@ -70,10 +76,10 @@ def run_physics(args: argparse.Namespace) -> dict:
         if r["backend"] != "mjx":
             continue
         for j in rows:
-            if j["backend"] == "jax" and not j["unroll"] and (j["drones_per_world"], j["worlds"]) == (r["drones_per_world"], r["worlds"]):
-                ratios.append({"drones_per_world": r["drones_per_world"], "worlds": r["worlds"], "jax_over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"]})
+            if j["backend"] in ("jax", "fused") and not j["unroll"] and (j["drones_per_world"], j["worlds"]) == (r["drones_per_world"], r["worlds"]):
+                ratios.append({"backend": j["backend"], "fused_block": j["fused_block"], "drones_per_world": r["drones_per_world"], "worlds": r["worlds"], "over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"]})
     for q in ratios:
-        print(f"jax/mjx throughput at {q['drones_per_world']} drones x {q['worlds']} worlds: {q['jax_over_mjx']:.1f}x")
+        print(f"{q['backend']}/mjx throughput at {q['drones_per_world']} drones x {q['worlds']} worlds: {q['over_mjx']:.1f}x")
     machine = args.machine or machine_name()
     result = {
         "benchmark": "physics",
@@ -83,7 +89,7 @@ def run_physics(args: argparse.Namespace) -> dict:
         "environment": environment_record(),
         "peak_memory_bytes": peak_memory_bytes(),
         "rows": rows,
-        "jax_over_mjx": ratios,
+        "over_mjx": ratios,
     }
     args.output.mkdir(parents=True, exist_ok=True)
     out = args.output / f"physics-{machine}.json"

@@ -17,6 +17,9 @@ import jax
 
 
 def git_commit(root: Path) -> str:
+    """The commit measured; DEFONEOS_COMMIT names it where the tree has no .git (device runs)."""
+    if os.environ.get("DEFONEOS_COMMIT"):
+        return os.environ["DEFONEOS_COMMIT"]
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True).stdout

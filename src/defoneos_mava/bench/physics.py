@@ -16,8 +16,8 @@ import jax.numpy as jnp
 from ..sim import simulator as sim
 
 
-def build_run(backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool):
-    config = sim.SimConfig(n_drones=drones, substeps=substeps, backend=backend, unroll=unroll)
+def build_run(backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, block: int = 128):
+    config = sim.SimConfig(n_drones=drones, substeps=substeps, backend=backend, unroll=unroll, fused_block=block)
     params = sim.make_params(config, airframe, dt=0.05)
     side = int(jnp.ceil(jnp.sqrt(drones)))
     idx = jnp.arange(drones)
@@ -25,7 +25,7 @@ def build_run(backend: str, airframe: str, drones: int, worlds: int, ticks: int,
     state0 = jax.vmap(lambda _: sim.init_state(params, pos))(jnp.arange(worlds))
     key = jax.random.PRNGKey(0)
     cmd = jax.random.uniform(key, (worlds, drones, 4), minval=-1.0, maxval=1.0) * jnp.array([3.0, 3.0, 1.0, 0.5])
-    step = jax.vmap(sim.make_step(config, airframe), in_axes=(None, 0, 0, 0))
+    step = sim.make_batched_step(config, airframe)
 
     @jax.jit
     def run(state, key):
@@ -37,10 +37,12 @@ def build_run(backend: str, airframe: str, drones: int, worlds: int, ticks: int,
     return run, state0
 
 
-def measure(backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, repeats: int) -> dict[str, Any]:
-    from .common import time_call
+def measure(
+    backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, repeats: int, block: int = 128
+) -> dict[str, Any]:
+    from .common import peak_memory_bytes, time_call
 
-    run, state0 = build_run(backend, airframe, drones, worlds, ticks, substeps, unroll)
+    run, state0 = build_run(backend, airframe, drones, worlds, ticks, substeps, unroll, block)
     t0 = time.perf_counter()
     compiled = run.lower(state0, jax.random.PRNGKey(1)).compile()
     compile_s = time.perf_counter() - t0
@@ -58,10 +60,12 @@ def measure(backend: str, airframe: str, drones: int, worlds: int, ticks: int, s
         "ticks": ticks,
         "substeps": substeps,
         "unroll": unroll,
+        "fused_block": block if backend == "fused" else None,
         "compile_s": round(compile_s, 3),
         "median_s": median,
         "times_s": times,
         "drone_ticks_per_s": drones * worlds * ticks / median,
         "finite": finite,
         "crashed": crashed,
+        "process_peak_memory_bytes": peak_memory_bytes(),
     }

@@ -77,8 +77,8 @@ def make_mjx_integrator(config, specs: Sequence[AirframeSpec]):
     template = mjx.make_data(mx)
     n = config.n_drones
 
-    def integrate(params, s: DroneState, fr: Forces, h: jax.Array, wind) -> DroneState:
-        af = params.airframe
+    def integrate(q, s: DroneState, fr: Forces) -> DroneState:
+        af, h = q.airframe, q.h[0]
         gear = mx.actuator_gear.at[:, 5].set((af.rotor_dir.stack() * af.km[:, None]).reshape(-1))
         m = mx.replace(
             body_mass=mx.body_mass.at[1:].set(af.mass),

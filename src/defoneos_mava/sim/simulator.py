@@ -29,7 +29,7 @@ from .math3d import Vec
 from .state import ControllerState, DroneState, battery_dead, zeros_state
 
 ActionMode = Literal["velocity", "ctbr"]
-Backend = Literal["jax", "mjx"]
+Backend = Literal["jax", "mjx", "fused"]
 Integrator = Literal["euler", "rk4"]
 
 MIN_PHYSICS_HZ = 200.0
@@ -46,6 +46,7 @@ class SimConfig:
     backend: Backend = "jax"
     collisions: bool = True
     unroll: bool = False  # unroll the substep loop (measure before turning on)
+    fused_block: int = 128  # drones per kernel program in the fused backend
 
     def __post_init__(self) -> None:
         if self.n_drones < 1:
@@ -55,12 +56,12 @@ class SimConfig:
         for name, allowed in (
             ("integrator", ("euler", "rk4")),
             ("action_mode", ("velocity", "ctbr")),
-            ("backend", ("jax", "mjx")),
+            ("backend", ("jax", "mjx", "fused")),
         ):
             if getattr(self, name) not in allowed:
                 raise UserError(f"{getattr(self, name)!r} is not one of {allowed}", field=name)
-        if self.backend == "mjx" and self.integrator != "euler":
-            raise UserError("the mjx backend integrates with MuJoCo's Euler only", field="integrator", fix="use integrator='euler'")
+        if self.backend != "jax" and self.integrator != "euler":
+            raise UserError(f"the {self.backend} backend integrates with semi-implicit Euler only", field="integrator", fix="use integrator='euler'")
 
 
 @pytree_dataclass
@@ -146,18 +147,33 @@ def airframe_to_soa(af: AirframeParams) -> AirframeParams:
     return replace(af, mixer=Vec(*(Vec.of(af.mixer[..., j]) for j in range(4))))
 
 
-Integrate = Callable[[SimParams, DroneState, dyn.Forces, jax.Array, Vec], DroneState]
+@pytree_dataclass
+class SubstepInputs:
+    """Everything a substep reads besides the state, per drone and in SoA form: held over the tick."""
+
+    airframe: AirframeParams  # Vec fields
+    controller: ctl.ControllerParams  # Vec fields
+    command: Vec  # clipped setpoint
+    wind: Vec  # air velocity, world NED
+    h: jax.Array  # (D,) substep, s
+    air_density: jax.Array  # (D,)
+    alpha_up: jax.Array  # (D,) 1 - exp(-h / tau_up)
+    alpha_down: jax.Array
+    inv_disc_speed: jax.Array  # (D,) 1 / sqrt(2 rho A)
+
+
+Integrate = Callable[[SubstepInputs, DroneState, dyn.Forces], DroneState]
 
 
 def _integrate_jax(config: SimConfig) -> Integrate:
     if config.integrator == "rk4":
-        return lambda p, s, fr, h, wind: dyn.integrate_rk4(p.airframe, s, h, p.environment.air_density, wind)
-    return lambda p, s, fr, h, wind: dyn.integrate_euler(p.airframe, s, fr, h)
+        return lambda q, s, fr: dyn.integrate_rk4(q.airframe, s, q.h, q.air_density, q.wind)
+    return lambda q, s, fr: dyn.integrate_euler(q.airframe, s, fr, q.h)
 
 
-def rotor_targets(config: SimConfig, p: SimParams, s: DroneState, command: Vec, h: jax.Array) -> tuple[Vec, DroneState]:
+def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[Vec, DroneState]:
     """Run the controller cascade: rotor-speed targets and the updated controller state."""
-    af, cp = p.airframe, p.controller
+    af, cp, command, h = q.airframe, q.controller, q.command, q.h
     airborne = s.pos.z < -1e-3
     f_max = af.kf * af.max_rotor_speed**2
     vel_int = s.ctrl.vel_int
@@ -190,8 +206,56 @@ def clip_command(config: SimConfig, command: jax.Array) -> jax.Array:
 StepFn = Callable[[SimParams, DroneState, jax.Array, jax.Array], DroneState]
 
 
+def tick_inputs(config: SimConfig, params: SimParams, state: DroneState, command: jax.Array, key: jax.Array) -> tuple[DroneState, SubstepInputs]:
+    """The once-per-tick part: slow disturbances, then the loop invariants of the substeps."""
+    env = params.environment
+    n = config.n_drones
+    state = advance_disturbances(env, state, key, params.dt)
+    af = airframe_to_soa(params.airframe)
+    h = jnp.broadcast_to(params.dt / config.substeps, (n,))
+    rho = jnp.broadcast_to(env.air_density, (n,))
+    inputs = SubstepInputs(
+        airframe=af,
+        controller=m3.split_fields(params.controller, ctl.ControllerParams.VECTOR_FIELDS),
+        command=Vec.of(clip_command(config, command)),
+        wind=Vec.of(wind_at(env, state)),
+        h=h,
+        air_density=rho,
+        alpha_up=1.0 - jnp.exp(-h / af.tau_up),
+        alpha_down=1.0 - jnp.exp(-h / af.tau_down),
+        # (a vacuum, air_density = 0, is allowed in tests: rotors there make no thrust to pay for)
+        inv_disc_speed=1.0 / jnp.sqrt(jnp.maximum(2.0 * rho * af.rotor_area, 1e-9)),
+    )
+    return state, inputs
+
+
+def substep(config: SimConfig, integrate: Integrate, q: SubstepInputs, s: DroneState) -> DroneState:
+    """One physics substep on the SoA state: controller, forces, integration, ground, battery, motors."""
+    af = q.airframe
+    target, s = rotor_targets(config, q, s)
+    fr = dyn.forces(af, q.air_density, s, q.wind)
+    s = integrate(q, s, fr)
+    s = dyn.ground_contact(af, s)
+    soc, voltage = dyn.battery_step(af, s.soc, dyn.electrical_power(af, fr.rotor_thrust, q.inv_disc_speed), q.h)
+    return replace(s, soc=soc, voltage=voltage, rotor_speed=dyn.motor_step(s.rotor_speed, target, q.alpha_up, q.alpha_down))
+
+
+def finish_tick(config: SimConfig, params: SimParams, state: DroneState) -> DroneState:
+    """The once-per-tick part after the substeps: drone-to-drone collisions."""
+    if config.collisions and config.n_drones > 1:
+        hit = collisions(state.pos, params.airframe.collision_radius, jnp.ones_like(state.crashed))
+        state = replace(state, crashed=state.crashed | hit)
+    return state
+
+
 def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | AirframeSpec] | None = None) -> StepFn:
-    """Build the tick function for ``config``. The mjx backend needs the airframes (its MJCF)."""
+    """Build the tick function of one world for ``config``; batch it with ``jax.vmap``.
+
+    The mjx backend needs the airframes (its MJCF). The fused backend is batched by nature:
+    use ``make_batched_step``.
+    """
+    if config.backend == "fused":
+        raise UserError("the fused backend steps whole batches", field="backend", fix="use make_batched_step")
     if config.backend == "mjx":
         if airframes is None:
             raise UserError("the mjx backend needs the airframes to build its MJCF", field="airframes")
@@ -202,32 +266,27 @@ def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | 
         integrate = _integrate_jax(config)
 
     def step(params: SimParams, state: DroneState, command: jax.Array, key: jax.Array) -> DroneState:
-        env = params.environment
-        h = params.dt / config.substeps
-        state = advance_disturbances(env, state, key, params.dt)
-        wind = Vec.of(wind_at(env, state))
-        cmd = Vec.of(clip_command(config, command))
-        af = airframe_to_soa(params.airframe)
-        p = replace(params, airframe=af, controller=m3.split_fields(params.controller, ctl.ControllerParams.VECTOR_FIELDS))
-        # Loop invariants, computed once per tick rather than every substep.
-        alpha_up = 1.0 - jnp.exp(-h / af.tau_up)
-        alpha_down = 1.0 - jnp.exp(-h / af.tau_down)
-        # (a vacuum, air_density = 0, is allowed in tests: rotors there make no thrust to pay for)
-        inv_disc_speed = 1.0 / jnp.sqrt(jnp.maximum(2.0 * env.air_density * af.rotor_area, 1e-9))
-
-        def substep(_: int, s: DroneState) -> DroneState:
-            target, s = rotor_targets(config, p, s, cmd, h)
-            fr = dyn.forces(af, env.air_density, s, wind)
-            s = integrate(p, s, fr, h, wind)
-            s = dyn.ground_contact(af, s)
-            soc, voltage = dyn.battery_step(af, s.soc, dyn.electrical_power(af, fr.rotor_thrust, inv_disc_speed), h)
-            return replace(s, soc=soc, voltage=voltage, rotor_speed=dyn.motor_step(s.rotor_speed, target, alpha_up, alpha_down))
-
-        soa = jax.lax.fori_loop(0, config.substeps, substep, state_to_soa(state), unroll=config.unroll)
-        state = state_from_soa(soa)
-        if config.collisions and config.n_drones > 1:
-            hit = collisions(state.pos, params.airframe.collision_radius, jnp.ones_like(state.crashed))
-            state = replace(state, crashed=state.crashed | hit)
-        return state
+        state, inputs = tick_inputs(config, params, state, command, key)
+        body = lambda _, s: substep(config, integrate, inputs, s)
+        soa = jax.lax.fori_loop(0, config.substeps, body, state_to_soa(state), unroll=config.unroll)
+        return finish_tick(config, params, state_from_soa(soa))
 
     return step
+
+
+BatchedStepFn = Callable[[SimParams, DroneState, jax.Array, jax.Array], DroneState]
+
+
+def make_batched_step(
+    config: SimConfig,
+    airframes: str | AirframeSpec | Sequence[str | AirframeSpec] | None = None,
+    *,
+    params_batched: bool = False,
+) -> BatchedStepFn:
+    """The tick of a batch of worlds: ``step(params, states, commands, keys)`` with a leading
+    ``(worlds,)`` axis on states, commands and keys (and on params if ``params_batched``)."""
+    if config.backend == "fused":
+        from .fused import make_fused_step
+
+        return make_fused_step(config, params_batched=params_batched, block=config.fused_block)
+    return jax.vmap(make_step(config, airframes), in_axes=(0 if params_batched else None, 0, 0, 0))
