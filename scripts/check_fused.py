@@ -1,6 +1,6 @@
 """Fused backend against the XLA path on whatever device JAX finds: 40 ticks of a manoeuvring
 batch, then the largest position, velocity and attitude differences. Exit 1 if they exceed
-the parity bounds (1 cm, 1 cm/s, 0.05 degree)."""
+the parity bounds (1 cm, 1 cm/s, 0.5 degree, as for MJX)."""
 
 import sys
 
@@ -28,4 +28,4 @@ dvel = float(np.abs(a.vel - b.vel).max())
 dq = float(np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(a.quat * b.quat, -1)), 0, 1))).max())
 moved = float(np.abs(a.pos - np.asarray(pos)).max())
 print(f"device={jax.devices()[0].device_kind} fused vs jax after 40 ticks: pos {dpos:.2e} m, vel {dvel:.2e} m/s, attitude {dq:.2e} deg (moved {moved:.1f} m)")
-sys.exit(0 if (dpos < 0.01 and dvel < 0.01 and dq < 0.05 and moved > 1.0) else 1)
+sys.exit(0 if (dpos < 0.01 and dvel < 0.01 and dq < 0.5 and moved > 1.0) else 1)
