@@ -37,11 +37,21 @@ ensure_venv() {
     echo "       None was found on PATH or under pyenv. Install one (e.g. 'pyenv install 3.12') and rerun." >&2
     exit 2
   fi
-  echo "[setup] building .venv with $("$py" --version) from requirements.lock ..." >&2
+  local log="$ROOT/.venv-setup.log"
+  echo "[setup] building .venv with $("$py" --version) from requirements.lock (log: $log) ..." >&2
   rm -rf "$VENV"
-  "$py" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip >&2
-  "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r "$ROOT/requirements.lock" >&2
-  "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps -e "$ROOT" >&2
+  if ! {
+    "$py" -m venv "$VENV" &&
+      "$VENV/bin/python" -m pip install --disable-pip-version-check --upgrade pip &&
+      "$VENV/bin/python" -m pip install --disable-pip-version-check -r "$ROOT/requirements.lock" &&
+      "$VENV/bin/python" -m pip install --disable-pip-version-check --no-deps -e "$ROOT"
+  } >"$log" 2>&1; then
+    tail -n 30 "$log" >&2
+    echo "error: could not build .venv from requirements.lock (full log: $log)." >&2
+    echo "       Check the network to the package index and rerun; .venv was removed." >&2
+    rm -rf "$VENV"
+    exit 2
+  fi
   echo "$want" > "$VENV/.pins"
+  echo "[setup] .venv ready" >&2
 }

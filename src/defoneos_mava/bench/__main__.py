@@ -37,6 +37,8 @@ def parser() -> argparse.ArgumentParser:
     ph.add_argument("--repeats", type=int, default=5)
     ph.add_argument("--output", type=Path, default=Path("benchmarks"))
     ph.add_argument("--machine", default=None, help="name in the output file (default: detected)")
+    tb = sub.add_parser("table", help="rewrite the generated tables in benchmarks/README.md from the JSON files")
+    tb.add_argument("--dir", type=Path, default=Path("benchmarks"))
     return p
 
 
@@ -105,6 +107,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     if args.bench == "physics":
         run_physics(args)
+    elif args.bench == "table":
+        from .table import update_readme
+
+        print(f"wrote {update_readme(args.dir)}")
 
 
 if __name__ == "__main__":
