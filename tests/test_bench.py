@@ -1,0 +1,32 @@
+"""The physics benchmark measures something real and its errors are clear."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from defoneos_mava.bench.__main__ import main
+from defoneos_mava.bench.table import BEGIN, END, update_readme
+
+
+def test_physics_benchmark_writes_rows_that_measured_flight(tmp_path):
+    main(["physics", "--backends", "jax,mjx", "--drones", "2", "--total", "8", "--ticks", "2", "--repeats", "1", "--output", str(tmp_path), "--machine", "test"])
+    result = json.loads((tmp_path / "physics-test.json").read_text())
+    rows = result["rows"]
+    assert {r["backend"] for r in rows} == {"jax", "mjx"}
+    for r in rows:
+        assert r["drone_ticks_per_s"] > 0 and r["finite"] and r["worlds"] == 4
+    assert result["over_mjx"][0]["over_mjx"] > 0
+    readme = update_readme(tmp_path)
+    text = readme.read_text()
+    assert BEGIN in text and END in text and "| jax |" in text
+
+
+def test_unknown_backend_is_one_clear_error(tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-m", "defoneos_mava.bench", "physics", "--backends", "warp", "--output", str(tmp_path)], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr and "--backends" in out.stderr and "warp" in out.stderr
+    assert not any(tmp_path.iterdir())

@@ -1,0 +1,38 @@
+"""The fused (Pallas) backend computes the same tick as the XLA path. On the CPU it runs in
+Pallas' interpreter, so this checks the very kernel body the GPU compiles."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from defoneos_mava.sim import simulator as sim
+
+
+def run(backend: str, worlds: int = 6, drones: int = 3, ticks: int = 12):
+    config = sim.SimConfig(n_drones=drones, backend=backend, fused_block=8)
+    params = sim.make_params(config, "strix")
+    pos = jnp.stack([jnp.arange(drones) * 5.0, jnp.zeros(drones), jnp.full((drones,), -10.0)], -1)
+    state = jax.vmap(lambda _: sim.init_state(params, pos))(jnp.arange(worlds))
+    step = jax.jit(sim.make_batched_step(config))
+    cmd = jax.random.uniform(jax.random.PRNGKey(0), (worlds, drones, 4), minval=-3.0, maxval=3.0)
+    for t in range(ticks):
+        state = step(params, state, cmd, jax.random.split(jax.random.PRNGKey(t), worlds))
+    return jax.device_get(state)
+
+
+def test_fused_matches_the_xla_path():
+    a, b = run("jax"), run("fused")  # 18 drones: not a multiple of the block, so padding is exercised
+    np.testing.assert_allclose(b.pos, a.pos, atol=1e-4)
+    np.testing.assert_allclose(b.vel, a.vel, atol=1e-4)
+    np.testing.assert_allclose(b.quat, a.quat, atol=1e-4)
+    np.testing.assert_allclose(b.soc, a.soc, atol=1e-6)
+    assert (a.crashed == b.crashed).all()
+    assert np.abs(a.pos[:, :, :2]).max() > 0.5  # they really flew
+
+
+def test_fused_is_deterministic():
+    a, b = run("fused"), run("fused")
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
