@@ -1,0 +1,180 @@
+"""Versioned observation layouts, slot by slot.
+
+``obs_v1`` (120 values) serves the cooperative stages, ``obs_v2`` (200) the contested ones: the
+same 120 slots plus eight adversary slots. Neighbour and adversary slots are fixed and masked,
+so one network serves every team size. ``docs/observations.md`` is generated from ``SLOTS``.
+
+Values are scaled to be of order one; the scale of each slot is part of the layout and listed
+in the table, so a policy trained here sees the same numbers from the MAVLink adapter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from ..sim import math3d as m3
+from ..sim.environment import Measurement
+from ..sim.math3d import Vec
+
+POS_SCALE = 100.0  # m
+VEL_SCALE = 15.0  # m/s (the largest horizontal setpoint)
+ACC_SCALE = 9.80665  # m/s^2
+RATE_SCALE = 3.8  # rad/s (PX4's 220 deg/s rate limit)
+NEIGHBOURS = 6
+NEIGHBOUR_WIDTH = 10
+ADVERSARIES = 8
+ADVERSARY_WIDTH = 10
+MISSION_WIDTH = 10
+PAYLOAD_WIDTH = 20
+
+
+@dataclasses.dataclass(frozen=True)
+class Slot:
+    start: int
+    stop: int
+    name: str
+    meaning: str
+
+
+def _neighbour_slots(base: int, count: int, who: str, fields: list[str], width: int = NEIGHBOUR_WIDTH) -> list[Slot]:
+    out = []
+    for k in range(count):
+        start = base + k * width
+        out.append(Slot(start, start + width, f"{who}[{k}]", f"{who} {k} (nearest first): " + "; ".join(fields)))
+    return out
+
+
+NEIGHBOUR_FIELDS = [
+    "relative position N, E, D / 100 m",
+    "relative velocity N, E, D / 15 m/s",
+    "distance / 100 m",
+    "comms link up (1) or last value held (0)",
+    "age of the last report / 1 s",
+    "slot present (1) or empty (0)",
+]
+ADVERSARY_FIELDS = [
+    "relative position N, E, D / 100 m",
+    "relative velocity N, E, D / 15 m/s",
+    "distance / 100 m",
+    "identified hostile (1) or not yet (0)",
+    "capture progress 0..1",
+    "slot present (1) or empty (0)",
+]
+
+OBS_V1: tuple[Slot, ...] = (
+    Slot(0, 3, "position", "own position N, E, D from the mission origin / 100 m (zero when GPS is denied)"),
+    Slot(3, 4, "yaw", "heading / pi"),
+    Slot(4, 7, "velocity", "velocity N, E, D / 15 m/s"),
+    Slot(7, 10, "acceleration", "specific force in the body frame / g (accelerometer, bias and noise included)"),
+    Slot(10, 13, "gyro", "body rates / 3.8 rad/s (gyro, bias and noise included)"),
+    Slot(13, 17, "attitude", "attitude quaternion w, x, y, z (estimate)"),
+    Slot(17, 20, "tilt", "body z axis in the world frame (gravity direction seen by the drone)"),
+    Slot(20, 21, "battery", "state of charge 0..1"),
+    Slot(21, 22, "voltage", "loaded pack voltage over full-pack voltage"),
+    Slot(22, 23, "battery_low", "1 below 20 % charge"),
+    Slot(23, 24, "gps_valid", "1 with a position fix, 0 when denied"),
+    Slot(24, 25, "comms_health", "fraction of team neighbours heard this tick"),
+    Slot(25, 26, "altitude", "height above ground / 100 m (barometer; available without GPS)"),
+    Slot(26, 27, "time_left", "fraction of the episode left"),
+    Slot(27, 28, "crashed", "1 once crashed"),
+    Slot(28, 30, "reserved", "zero (kept so later health signals need no new layout version)"),
+    *_neighbour_slots(30, NEIGHBOURS, "neighbour", NEIGHBOUR_FIELDS),
+    Slot(90, 100, "mission", "task-specific mission state (each task documents its ten values)"),
+    Slot(100, 120, "payload", "payload state (payload tasks; zero otherwise)"),
+)
+OBS_V2: tuple[Slot, ...] = OBS_V1 + tuple(_neighbour_slots(120, ADVERSARIES, "adversary", ADVERSARY_FIELDS))
+LAYOUTS = {"obs_v1": OBS_V1, "obs_v2": OBS_V2}
+SIZES = {"obs_v1": 120, "obs_v2": 200}
+
+
+def _check(layout: tuple[Slot, ...], size: int) -> None:
+    cursor = 0
+    for slot in layout:
+        assert slot.start == cursor, (slot, cursor)
+        cursor = slot.stop
+    assert cursor == size
+
+
+for _name, _layout in LAYOUTS.items():
+    _check(_layout, SIZES[_name])
+
+
+def own_block(meas: Measurement, alt: jax.Array, time_left: jax.Array, crashed: jax.Array, comms_health: jax.Array, v_full: jax.Array) -> jax.Array:
+    """(N, 30): slots 0-29 from a drone's own measurements."""
+    q = Vec.of(meas.quat)
+    yaw = m3.yaw_of(q) / jnp.pi
+    bz = m3.body_z(q).stack()
+    n = meas.pos.shape[0]
+    col = lambda a: jnp.broadcast_to(a, (n,)).astype(jnp.float32)[:, None]
+    cols = [
+        meas.pos / POS_SCALE,
+        yaw[:, None],
+        meas.vel / VEL_SCALE,
+        meas.accel / ACC_SCALE,
+        meas.gyro / RATE_SCALE,
+        meas.quat,
+        bz,
+        col(meas.soc),
+        col(meas.voltage / v_full),
+        col(meas.soc < 0.2),
+        col(meas.pos_valid),
+        col(comms_health),
+        col(alt / POS_SCALE),
+        col(time_left),
+        col(crashed),
+        jnp.zeros((n, 2), jnp.float32),
+    ]
+    return jnp.concatenate(cols, axis=-1)
+
+
+def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: jax.Array, flag_b: jax.Array, k: int) -> jax.Array:
+    """(N, k * 10): each drone's k nearest others, nearest first, empty slots all zero.
+
+    ``rel``/``relv`` (N, M, 3) are the others' positions and velocities relative to each drone,
+    ``present`` (N, M) which of them it may see, and ``flag_a``/``flag_b`` (N, M) the two
+    per-pair values of the layout (comms link and report age for friends; identified and
+    capture progress for adversaries).
+    """
+    m = rel.shape[1]
+    if m < k:  # pad so top_k always has k candidates
+        pad = ((0, 0), (0, k - m))
+        rel, relv = (jnp.pad(a, pad + ((0, 0),)) for a in (rel, relv))
+        present, flag_a, flag_b = (jnp.pad(a, pad) for a in (present, flag_a, flag_b))
+    dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1) + 1e-12)
+    _, idx = jax.lax.top_k(jnp.where(present, -dist, -jnp.inf), k)
+    take = lambda a: jnp.take_along_axis(a, idx if a.ndim == 2 else idx[..., None], axis=1)
+    ok = take(present)
+    block = jnp.concatenate(
+        [
+            take(rel) / POS_SCALE,
+            take(relv) / VEL_SCALE,
+            take(dist)[..., None] / POS_SCALE,
+            take(flag_a)[..., None],
+            take(flag_b)[..., None],
+            ok[..., None].astype(jnp.float32),
+        ],
+        axis=-1,
+    )
+    return jnp.where(ok[..., None], block, 0.0).reshape(rel.shape[0], k * NEIGHBOUR_WIDTH)
+
+
+def markdown_table() -> str:
+    """The layouts as a markdown document (written to docs/observations.md)."""
+    lines = [
+        "# Observation layouts",
+        "",
+        "Generated from `src/defoneos_mava/envs/observations.py` by `python -m defoneos_mava.envs.docs`; do not edit by hand.",
+        "",
+        "`obs_v1` has 120 values (cooperative stages); `obs_v2` has 200: the same 120 plus eight adversary slots.",
+        "Empty neighbour and adversary slots are all zero, with their `present` value 0.",
+        "",
+        "| slots | name | meaning |",
+        "| --- | --- | --- |",
+    ]
+    for slot in OBS_V2:
+        span = f"{slot.start}" if slot.stop - slot.start == 1 else f"{slot.start}-{slot.stop - 1}"
+        lines.append(f"| {span} | `{slot.name}` | {slot.meaning} |")
+    return "\n".join(lines) + "\n"
