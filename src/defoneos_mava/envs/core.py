@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from ..sim import airframe as afm
 from ..sim import simulator as sim
-from ..sim.controller import VELOCITY_BOUNDS
+from ..sim.controller import VELOCITY_BOUNDS  # noqa: F401  (re-exported for the tasks)
 from ..sim.environment import EnvironmentParams, Measurement, SensorParams, calm_environment, perfect_sensors, sense
 from ..sim.state import DroneState
 from ..struct import pytree_dataclass, replace
@@ -189,6 +189,8 @@ class SwarmEnv:
             link=jnp.ones((self.n_agents, self.n_agents), bool),
         )
         zero_n = jnp.zeros((self.n_agents,), jnp.float32)
+        # The signals' structure must not change between reset and step (scan carries it).
+        signals = jax.tree_util.tree_map(jnp.zeros_like, self.task.update(params, task, drones, meas, jnp.int32(0)).signals)
         state = EnvState(
             sim=drones,
             sim_params=sim_params,
@@ -204,7 +206,7 @@ class SwarmEnv:
             done=jnp.asarray(False),
             truncated=jnp.asarray(False),
             success=jnp.asarray(False),
-            signals={},
+            signals=signals,
             metrics={"return": jnp.float32(0.0), "crashes": jnp.int32(0)},
             step=jnp.int32(0),
             key=k_next,

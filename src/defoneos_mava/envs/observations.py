@@ -29,6 +29,7 @@ ADVERSARIES = 8
 ADVERSARY_WIDTH = 10
 MISSION_WIDTH = 10
 PAYLOAD_WIDTH = 20
+OBS_MISSION = 90  # first mission slot
 
 
 @dataclasses.dataclass(frozen=True)
