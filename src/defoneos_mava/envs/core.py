@@ -103,10 +103,11 @@ class Task(Protocol):
     def spawn(self, key: jax.Array, params: EnvParams) -> tuple[Any, jax.Array, jax.Array]:
         """(task state, start positions (N, 3), start yaws (N,))."""
 
-    def update(self, params: EnvParams, task: Any, drones: DroneState, meas: Measurement, step: jax.Array) -> TaskStep: ...
+    def update(self, params: EnvParams, task: Any, drones: DroneState, meas: Measurement, step: jax.Array, key: jax.Array) -> TaskStep:
+        """Advance the task after a tick; ``key`` is for the task's own sensing noise."""
 
-    def mission(self, params: EnvParams, task: Any, drones: DroneState, meas: Measurement) -> jax.Array:
-        """(N, 10) mission slots."""
+    def mission(self, params: EnvParams, task: Any, drones: DroneState, meas: Measurement, comms: "Comms") -> jax.Array:
+        """(N, 10) mission slots, from what each drone knows (its own estimate, what it heard)."""
 
     def mission_global(self, params: EnvParams, task: Any, drones: DroneState) -> jax.Array:
         """(16,) mission summary for the centralised critic (true state)."""
@@ -190,7 +191,9 @@ class SwarmEnv:
         )
         zero_n = jnp.zeros((self.n_agents,), jnp.float32)
         # The signals' structure must not change between reset and step (scan carries it).
-        signals = jax.tree_util.tree_map(jnp.zeros_like, self.task.update(params, task, drones, meas, jnp.int32(0)).signals)
+        first = self.task.update(params, task, drones, meas, jnp.int32(0), jax.random.fold_in(k_sense, 1))
+        task = first.task
+        signals = jax.tree_util.tree_map(jnp.zeros_like, first.signals)
         state = EnvState(
             sim=drones,
             sim_params=sim_params,
@@ -216,7 +219,7 @@ class SwarmEnv:
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         params = state.params
-        key, k_sim, k_sense, k_comms = jax.random.split(state.key, 4)
+        key, k_sim, k_sense, k_comms, k_task = jax.random.split(state.key, 5)
         flying = params.team_mask & ~state.sim.crashed
         actions = jnp.where(flying[:, None], jnp.clip(actions, -1.0, 1.0), 0.0)
         command = actions * jnp.asarray(VELOCITY_BOUNDS)
@@ -225,7 +228,7 @@ class SwarmEnv:
         meas = sense(state.sim_params.sensors, drones, k_sense)
         comms = self._exchange(state.comms, meas, params, k_comms)
         t = state.step + 1
-        out = self.task.update(params, state.task, drones, meas, t)
+        out = self.task.update(params, state.task, drones, meas, t, k_task)
         truncated = (t >= params.episode_ticks) & ~out.terminated
         done = out.terminated
         reward = jnp.where(params.team_mask, self.task.reward(params, out.signals), 0.0)
@@ -274,7 +277,7 @@ class SwarmEnv:
         neighbours = obs.nearest_block(
             rel_pos, rel_vel, others, state.comms.link.astype(jnp.float32), jnp.minimum(state.comms.age, 10.0), obs.NEIGHBOURS
         )
-        mission = self.task.mission(params, state.task, drones, meas)
+        mission = self.task.mission(params, state.task, drones, meas, state.comms)
         payload = jnp.zeros((n, obs.PAYLOAD_WIDTH))
         parts = [own, neighbours, mission, payload]
         if self.task.layout == "obs_v2":

@@ -67,7 +67,7 @@ class Hover:
         state = HoverState(target=target, err_sq=jnp.zeros(n), ticks=jnp.int32(0), crashed_any=jnp.asarray(False))
         return state, start, jnp.zeros(n)
 
-    def update(self, params: EnvParams, task: HoverState, drones, meas, step) -> TaskStep:
+    def update(self, params: EnvParams, task: HoverState, drones, meas, step, key) -> TaskStep:
         tp = params.task
         dist = jnp.linalg.norm(drones.pos - task.target, axis=-1)
         in_window = step > (1.0 - tp.window) * params.episode_ticks
@@ -82,7 +82,7 @@ class Hover:
         signals = {"distance": dist, "crashed": crashed.astype(jnp.float32), "in_window": in_window.astype(jnp.float32)}
         return TaskStep(task=new, signals=signals, terminated=crashed_any, success=success)
 
-    def mission(self, params: EnvParams, task: HoverState, drones, meas) -> jax.Array:
+    def mission(self, params: EnvParams, task: HoverState, drones, meas, comms) -> jax.Array:
         rel = (task.target - meas.pos) / MISSION_SCALE
         dist = jnp.linalg.norm(rel, axis=-1, keepdims=True)
         n = rel.shape[0]

@@ -1,0 +1,53 @@
+"""Registered env ids: each is a task family, a team size and the stage's parameters.
+
+A registered id is a built-in scenario: later, scenario files (issue #5) build the same
+``(SwarmEnv, EnvParams)`` pair from YAML.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from ..errors import UserError
+from ..sim.environment import perfect_sensors
+from .core import EnvParams, SwarmEnv
+from .formation import Formation
+from .hover import Hover
+from .waypoint import Waypoint
+
+# GPS, velocity, attitude, gyro and accelerometer noise of a small PX4 vehicle's estimator.
+FIELD_SENSORS = dict(pos_std=0.3, vel_std=0.1, att_std=0.01, gyro_std=0.01, accel_std=0.05)
+
+
+def _hover() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Hover(1), 1)
+    return env, env.default_params(
+        wind_max=8.0, gust_std=1.0, sensors=perfect_sensors(**FIELD_SENSORS), gyro_bias_walk=0.001, accel_bias_walk=0.01, randomization=1.0
+    )
+
+
+def _waypoint() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Waypoint(1), 1)
+    return env, env.default_params(
+        wind_max=4.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS, gps_denied=True), gyro_bias_walk=0.001, randomization=1.0
+    )
+
+
+def _formation() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Formation(2), 2)
+    return env, env.default_params(wind_max=5.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.3, randomization=1.0)
+
+
+REGISTRY: dict[str, Callable[[], tuple[SwarmEnv, EnvParams]]] = {
+    "hover-v0": _hover,
+    "waypoint-v0": _waypoint,
+    "formation-v0": _formation,
+}
+
+
+def make(env_id: str) -> tuple[SwarmEnv, EnvParams]:
+    """The env and its stage parameters for a registered id."""
+    try:
+        return REGISTRY[env_id]()
+    except KeyError:
+        raise UserError(f"unknown env id {env_id!r}", field="env", fix=f"use one of {sorted(REGISTRY)}") from None

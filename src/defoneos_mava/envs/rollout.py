@@ -1,0 +1,40 @@
+"""Whole episodes in one jitted call, for tests, baselines and evaluation: every world runs
+its episode to the end, then holds its final state."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from .core import EnvParams, EnvState, SwarmEnv
+
+Policy = Callable[[EnvState, jax.Array], jax.Array]
+
+
+def scripted(env: SwarmEnv) -> Policy:
+    return lambda state, key: env.task.scripted_policy(state)
+
+
+def uniform_random(env: SwarmEnv) -> Policy:
+    return lambda state, key: jax.random.uniform(key, (env.n_agents, 4), minval=-1.0, maxval=1.0)
+
+
+def run_episode(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array) -> EnvState:
+    k_reset, k_policy = jax.random.split(key)
+    state = env.reset(k_reset, params)
+
+    def body(s: EnvState, k: jax.Array):
+        nxt = env.step(s, policy(s, k))
+        over = s.done | s.truncated
+        return jax.tree_util.tree_map(lambda new, old: jnp.where(over, old, new), nxt, s), None
+
+    final, _ = jax.lax.scan(body, state, jax.random.split(k_policy, params.episode_ticks.item() if hasattr(params.episode_ticks, "item") else 1200))
+    return final
+
+
+def run_episodes(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, episodes: int) -> EnvState:
+    """Final states of ``episodes`` seeded episodes; episode i uses ``fold_in(key, i)``."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(episodes))
+    return jax.jit(jax.vmap(lambda k: run_episode(env, params, policy, k)))(keys)
