@@ -79,6 +79,7 @@ class EnvState:
     step: jax.Array  # () int32
     key: jax.Array
     params: EnvParams
+    info: dict  # AutoReset: the finished episode's last observation and results, else zeros
 
 
 @pytree_dataclass
@@ -214,8 +215,10 @@ class SwarmEnv:
             step=jnp.int32(0),
             key=k_next,
             params=params,
+            info={},
         )
-        return replace(state, obs=self._observe(state, meas))
+        state = replace(state, obs=self._observe(state, meas))
+        return replace(state, info=episode_info(state, jnp.asarray(False)))
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         params = state.params
@@ -307,3 +310,48 @@ class SwarmEnv:
         )
         per_agent = jnp.where(state.params.team_mask[:, None], per_agent, 0.0)
         return jnp.concatenate([per_agent.reshape(-1), self.task.mission_global(state.params, state.task, d)])
+
+
+def episode_info(state: EnvState, finished: jax.Array) -> dict:
+    """What AutoReset keeps of an episode that ended: its last observation (to bootstrap the
+    value at a time limit), its results, and whether one ended at all this step."""
+    z = lambda x: jnp.where(finished, x, jnp.zeros_like(x))
+    return {
+        "episode_finished": finished,
+        "final_agents_view": z(state.obs.agents_view),
+        "final_global_state": z(state.obs.global_state),
+        "episode_return": z(state.metrics["return"]),
+        "episode_crashes": z(state.metrics["crashes"]),
+        "episode_success": finished & state.success,
+        "episode_length": z(state.step),
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class AutoReset:
+    """Starts a new episode (same params, next key) in the step after which one ended.
+
+    The returned state is the new episode's first state, but ``reward``, ``done``,
+    ``truncated``, ``success`` and ``signals`` are the finished step's, and ``info`` holds the
+    finished episode's final observation and results.
+    """
+
+    env: SwarmEnv
+
+    def reset(self, key: jax.Array, params: EnvParams | None = None) -> EnvState:
+        return self.env.reset(key, params)
+
+    def step(self, state: EnvState, actions: jax.Array) -> EnvState:
+        nxt = self.env.step(state, actions)
+        over = nxt.done | nxt.truncated
+        fresh = self.env.reset(nxt.key, nxt.params)
+        out = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), fresh, nxt)
+        return replace(
+            out,
+            reward=nxt.reward,
+            done=nxt.done,
+            truncated=nxt.truncated,
+            success=nxt.success,
+            signals=nxt.signals,
+            info=episode_info(nxt, over),
+        )

@@ -21,7 +21,8 @@ def uniform_random(env: SwarmEnv) -> Policy:
     return lambda state, key: jax.random.uniform(key, (env.n_agents, 4), minval=-1.0, maxval=1.0)
 
 
-def run_episode(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array) -> EnvState:
+def run_episode(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, ticks: int) -> EnvState:
+    """One episode of at most ``ticks`` steps (pass ``int(params.episode_ticks)``)."""
     k_reset, k_policy = jax.random.split(key)
     state = env.reset(k_reset, params)
 
@@ -30,11 +31,12 @@ def run_episode(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array
         over = s.done | s.truncated
         return jax.tree_util.tree_map(lambda new, old: jnp.where(over, old, new), nxt, s), None
 
-    final, _ = jax.lax.scan(body, state, jax.random.split(k_policy, params.episode_ticks.item() if hasattr(params.episode_ticks, "item") else 1200))
+    final, _ = jax.lax.scan(body, state, jax.random.split(k_policy, ticks))
     return final
 
 
 def run_episodes(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, episodes: int) -> EnvState:
     """Final states of ``episodes`` seeded episodes; episode i uses ``fold_in(key, i)``."""
+    ticks = int(params.episode_ticks)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(episodes))
-    return jax.jit(jax.vmap(lambda k: run_episode(env, params, policy, k)))(keys)
+    return jax.jit(jax.vmap(lambda k: run_episode(env, params, policy, k, ticks)))(keys)

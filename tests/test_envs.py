@@ -1,0 +1,131 @@
+"""Task environments: every family's success predicate can be met by a scripted baseline and
+is not met by chance; the interface keeps time limits apart from terminations; stage
+parameters are data; observations follow their documented layout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from defoneos_mava.envs import observations as obs
+from defoneos_mava.envs.core import AutoReset
+from defoneos_mava.envs.registry import REGISTRY, make
+from defoneos_mava.envs.rollout import run_episodes, scripted, uniform_random
+from defoneos_mava.errors import UserError
+from defoneos_mava.struct import replace
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODES = 200
+
+
+@pytest.mark.parametrize("env_id", sorted(REGISTRY))
+def test_scripted_baseline_succeeds_and_random_does_not(env_id):
+    env, params = make(env_id)
+    good = run_episodes(env, params, scripted(env), jax.random.PRNGKey(1), EPISODES)
+    bad = run_episodes(env, params, uniform_random(env), jax.random.PRNGKey(2), EPISODES)
+    good_rate, bad_rate = float(good.success.mean()), float(bad.success.mean())
+    assert good_rate >= 0.9, (env_id, good_rate)
+    assert bad_rate <= 0.1, (env_id, bad_rate)
+    # Every episode really ended, one way or the other.
+    assert bool(jnp.all(good.done | good.truncated)) and bool(jnp.all(bad.done | bad.truncated))
+
+
+def test_time_limit_is_truncation_not_termination():
+    env, params = make("hover-v0")
+    params = replace(params, episode_ticks=jnp.int32(40))
+    final = run_episodes(env, params, scripted(env), jax.random.PRNGKey(0), 4)
+    assert bool(jnp.all(final.truncated)) and not bool(jnp.any(final.done))
+    assert int(final.step[0]) == 40
+
+
+def test_a_crash_terminates():
+    env, params = make("hover-v0")
+    dive = lambda state, key: jnp.tile(jnp.array([[0.0, 0.0, 1.0, 0.0]]), (env.n_agents, 1))
+    final = run_episodes(env, params, dive, jax.random.PRNGKey(0), 2)
+    assert bool(jnp.all(final.done)) and not bool(jnp.any(final.truncated)) and not bool(jnp.any(final.success))
+    assert int(final.metrics["crashes"][0]) == 1
+
+
+def test_stage_parameters_are_data_and_do_not_recompile():
+    env, params = make("hover-v0")
+    step = jax.jit(env.step)
+    state = env.reset(jax.random.PRNGKey(0), params)
+    step(state, jnp.zeros((1, 4)))
+    calm = replace(params, wind_max=jnp.float32(0.0), comms_dropout=jnp.float32(0.5))
+    state = env.reset(jax.random.PRNGKey(0), calm)
+    step(state, jnp.zeros((1, 4)))
+    assert step._cache_size() == 1
+
+
+def test_observation_sizes_and_masked_team_slots():
+    env, params = make("formation-v0")
+    assert env.obs_size == 120
+    params = replace(params, team_mask=jnp.array([True, False]))
+    state = env.reset(jax.random.PRNGKey(0), params)
+    state = env.step(state, jnp.ones((2, 4)) * 0.1)
+    view = np.asarray(state.obs.agents_view)
+    assert view.shape == (2, 120)
+    assert np.all(view[1] == 0.0) and float(state.reward[1]) == 0.0
+    assert not bool(state.obs.action_mask[1])
+    # The leader sees no teammate: every neighbour slot is empty.
+    assert np.all(view[0, 30:90] == 0.0)
+    assert state.obs.global_state.shape == (env.global_size,)
+
+
+def test_neighbour_slots_are_nearest_first():
+    rel = jnp.array([[[10.0, 0, 0], [2.0, 0, 0], [5.0, 0, 0]]])
+    present = jnp.array([[True, True, True]])
+    block = np.asarray(obs.nearest_block(rel, jnp.zeros_like(rel), present, jnp.ones((1, 3)), jnp.zeros((1, 3)), 6))
+    dists = block.reshape(6, 10)[:, 6] * obs.POS_SCALE
+    np.testing.assert_allclose(dists[:3], [2.0, 5.0, 10.0], rtol=1e-5)
+    assert np.all(block.reshape(6, 10)[3:] == 0.0)
+
+
+def test_gps_denied_hides_position():
+    env, params = make("waypoint-v0")
+    state = env.reset(jax.random.PRNGKey(0), params)
+    assert np.all(np.asarray(state.obs.agents_view[:, 0:3]) == 0.0)
+    assert float(state.obs.agents_view[0, 23]) == 0.0  # gps_valid
+
+
+def test_auto_reset_starts_a_new_episode_and_keeps_the_final_observation():
+    env, params = make("hover-v0")
+    params = replace(params, episode_ticks=jnp.int32(5))
+    wrapped = AutoReset(env)
+    state = wrapped.reset(jax.random.PRNGKey(0), params)
+    step = jax.jit(wrapped.step)
+    for t in range(5):
+        state = step(state, jnp.zeros((1, 4)))
+    assert bool(state.truncated) and bool(state.info["episode_finished"])
+    assert int(state.step) == 0 and int(state.info["episode_length"]) == 5
+    assert float(jnp.abs(state.info["final_agents_view"]).sum()) > 0
+    state = step(state, jnp.zeros((1, 4)))
+    assert not bool(state.truncated) and int(state.step) == 1 and not bool(state.info["episode_finished"])
+
+
+def test_one_world_equals_the_same_world_in_a_batch():
+    env, params = make("formation-v0")
+    keys = jax.random.split(jax.random.PRNGKey(3), 64)
+    batch = jax.jit(jax.vmap(lambda k: env.reset(k, params)))(keys)
+    one = jax.jit(lambda k: env.reset(k, params))(keys[9])
+    bstep = jax.jit(jax.vmap(env.step))
+    sstep = jax.jit(env.step)
+    acts = jax.random.uniform(jax.random.PRNGKey(4), (64, 2, 4), minval=-0.3, maxval=0.3)
+    for _ in range(5):
+        batch = bstep(batch, acts)
+        one = sstep(one, acts[9])
+    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[9], batch))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_unknown_env_id_is_a_user_error():
+    with pytest.raises(UserError, match="hover-v0"):
+        make("hover-v9")
+
+
+def test_observation_docs_are_generated_from_the_slot_table():
+    assert (ROOT / "docs" / "observations.md").read_text() == obs.markdown_table()
