@@ -7,7 +7,7 @@ OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 export PYTHONPATH="$PWD/src" PYTHONUNBUFFERED=1
 python3 -m pip install --quiet --no-index --no-deps .wheels/*.whl 2>&1 | tail -2
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
-timeout 200 python3 scripts/check_fused.py 2>&1 | grep -v -i warp | tee "$OUT/check_fused.txt"
-timeout 420 python3 -m defoneos_mava.bench physics --backends ${BACKENDS:-jax,fused,mjx} --drones 1,16,32 \
-  --total ${TOTALS:-65536,1048576} --mjx-max-total 65536 --blocks ${BLOCKS:-128} --ticks 20 --repeats 5 --output "$OUT" 2>&1 | grep -v -i warp
+timeout 120 python3 scripts/check_fused.py 2>&1 | grep -v -i warp | tee "$OUT/check_fused.txt"
+timeout 420 python3 -m defoneos_mava.bench physics --backends ${BACKENDS:-jax,fused,mjx} --drones ${DRONES:-1,16,32} \
+  --total ${TOTALS:-65536,1048576} --mjx-max-total 65536 --blocks ${BLOCKS:-128} --ticks 20 --repeats ${REPEATS:-5} --output "$OUT" 2>&1 | grep -v -i warp
 ls -la "$OUT"
