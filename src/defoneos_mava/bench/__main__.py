@@ -67,7 +67,7 @@ def run_physics(args: argparse.Namespace) -> dict:
                         continue
                     rows.append(row)
                     print(
-                        f"{backend:5s} unroll={str(unroll):5s} block={block:4d} drones/world={drones:3d} worlds={worlds:8d} "
+                        f"{backend:5s} unroll={str(unroll):5s} block={block if backend == 'fused' else '-':>4} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
                         flush=True,
