@@ -16,6 +16,7 @@ from defoneos_mava.sim import dynamics as dyn
 from defoneos_mava.sim import math3d as m3
 from defoneos_mava.sim.airframe import GRAVITY, load_airframe
 from defoneos_mava.sim.environment import calm_environment
+from defoneos_mava.struct import replace
 
 DT = 0.05
 
@@ -178,7 +179,7 @@ def test_battery_drains_monotonically_and_sag_lowers_the_climb_rate():
     def climb_rate(initial_soc: float) -> float:
         s = full_throttle.start()
         soc = jnp.full_like(s.soc, initial_soc)
-        s = s.__class__(**{**vars(s), "soc": soc, "voltage": dyn.open_circuit_voltage(full_throttle.params.airframe, soc)})
+        s = replace(s, soc=soc, voltage=dyn.open_circuit_voltage(full_throttle.params.airframe, soc))
         s, _ = full_throttle.fly(s, np.array([1.0, 0, 0, 0]), ticks=20)
         return -float(s.vel[0, 2])
 
@@ -190,7 +191,7 @@ def test_battery_drains_monotonically_and_sag_lowers_the_climb_rate():
 def test_a_dead_battery_stops_the_motors():
     f = Flight("crazyflie")
     s = f.start()
-    s = s.__class__(**{**vars(s), "soc": jnp.zeros_like(s.soc), "voltage": jnp.zeros_like(s.voltage)})
+    s = replace(s, soc=jnp.zeros_like(s.soc), voltage=jnp.zeros_like(s.voltage))
     s, _ = f.fly(s, np.zeros(4), ticks=20)
     assert float(jnp.max(s.rotor_speed)) < 100.0
     assert float(s.vel[0, 2]) > 5.0

@@ -12,6 +12,7 @@ Actions are normalised to [-1, 1] per component and scaled to PX4's offboard vel
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Protocol
 
 import jax
@@ -133,6 +134,12 @@ class SwarmEnv:
     def sim_config(self) -> sim.SimConfig:
         return sim.SimConfig(n_drones=self.n_agents, substeps=self.substeps)
 
+    @functools.cached_property
+    def _nominal(self) -> tuple[sim.SimParams, afm.RandomizationRanges]:
+        """The airframes' nominal parameters and randomisation ranges, read once per env."""
+        spec = afm.load_airframe(self.airframe)
+        return sim.make_params(self.sim_config, [spec] * self.n_agents, dt=TICK_S), afm.randomization_ranges([spec] * self.n_agents)
+
     @property
     def obs_size(self) -> int:
         return obs.SIZES[self.task.layout]
@@ -163,9 +170,7 @@ class SwarmEnv:
     def reset(self, key: jax.Array, params: EnvParams | None = None) -> EnvState:
         params = self.default_params() if params is None else params
         k_air, k_wind, k_dir, k_task, k_sense, k_next = jax.random.split(key, 6)
-        nominal = sim.make_params(self.sim_config, self.airframe, dt=TICK_S)
-        spec = afm.load_airframe(self.airframe)
-        ranges = afm.randomization_ranges([spec] * self.n_agents)
+        nominal, ranges = self._nominal
         scaled = jax.tree_util.tree_map(lambda r: r * params.randomization, ranges)
         speed = jax.random.uniform(k_wind, (), maxval=1.0) * params.wind_max
         heading = jax.random.uniform(k_dir, (), maxval=2 * jnp.pi)

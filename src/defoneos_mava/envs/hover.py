@@ -58,11 +58,12 @@ class Hover:
     def spawn(self, key, params: EnvParams):
         tp = params.task
         n = self.n_agents
-        k_off, = jax.random.split(key, 1)
+        k_dir, k_radius = jax.random.split(key)
         target = jnp.stack([jnp.zeros(n), jnp.arange(n) * tp.spacing, jnp.full((n,), -tp.altitude)], -1)
-        direction = jax.random.normal(k_off, (n, 3))
+        direction = jax.random.normal(k_dir, (n, 3))
         direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
-        radius = tp.spawn_radius * jax.random.uniform(jax.random.fold_in(k_off, 1), (n, 1)) ** (1 / 3)
+        # Uniform in the ball: radius ~ U^(1/3).
+        radius = tp.spawn_radius * jax.random.uniform(k_radius, (n, 1)) ** (1 / 3)
         start = target + direction * radius
         state = HoverState(target=target, err_sq=jnp.zeros(n), ticks=jnp.int32(0), crashed_any=jnp.asarray(False))
         return state, start, jnp.zeros(n)

@@ -77,12 +77,11 @@ class Waypoint:
         )
         return state, start, jnp.zeros(n)
 
-    def _landmark(self, task: WaypointState, pos: jax.Array, offset: int, params: EnvParams, key) -> jax.Array:
-        """(N, 4): noisy bearing (3) and range / 100 m (1) to waypoint index + offset (zeros past the end)."""
+    def _landmark(self, waypoints: jax.Array, idx: jax.Array, pos: jax.Array, params: EnvParams, key) -> jax.Array:
+        """(N, 4): noisy bearing (3) and range / 100 m (1) to waypoint ``idx`` (zeros past the end)."""
         k = self.n_waypoints
-        idx = task.index + offset
         valid = idx < k
-        target = task.waypoints[jnp.minimum(idx, k - 1)]
+        target = waypoints[jnp.minimum(idx, k - 1)]
         rel = target - pos
         rng = jnp.linalg.norm(rel, axis=-1, keepdims=True)
         k_b, k_r = jax.random.split(key)
@@ -105,8 +104,9 @@ class Waypoint:
         crashed_any = task.crashed_any | jnp.any(crashed)
         finished = jnp.all(jnp.where(params.team_mask, index >= k, True))
         k1, k2 = jax.random.split(key)
-        shown = task.__class__(waypoints=task.waypoints, index=index, distance=new_dist, seen=task.seen, crashed_any=crashed_any)
-        seen = jnp.concatenate([self._landmark(shown, drones.pos, 0, params, k1), self._landmark(shown, drones.pos, 1, params, k2)], -1)
+        seen = jnp.concatenate(
+            [self._landmark(task.waypoints, index, drones.pos, params, k1), self._landmark(task.waypoints, index + 1, drones.pos, params, k2)], -1
+        )
         new = WaypointState(waypoints=task.waypoints, index=index, distance=new_dist, seen=seen, crashed_any=crashed_any)
         signals = {
             "distance": new_dist,

@@ -20,8 +20,8 @@ from ..struct import replace
 from .simulator import (
     SimConfig,
     SimParams,
-    _integrate_jax,
     finish_tick,
+    jax_integrator,
     state_from_soa,
     state_to_soa,
     substep,
@@ -41,7 +41,7 @@ def _to_rows(tree) -> tuple[jax.Array, jax.tree_util.PyTreeDef, list]:
 
 
 def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: int = BLOCK):
-    integrate = _integrate_jax(config)
+    integrate = jax_integrator(config)
     interpret = jax.default_backend() != "gpu"
 
     def step(params: SimParams, states: DroneState, commands: jax.Array, keys: jax.Array) -> DroneState:

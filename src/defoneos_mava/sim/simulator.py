@@ -165,7 +165,8 @@ class SubstepInputs:
 Integrate = Callable[[SubstepInputs, DroneState, dyn.Forces], DroneState]
 
 
-def _integrate_jax(config: SimConfig) -> Integrate:
+def jax_integrator(config: SimConfig) -> Integrate:
+    """The hand-written rigid-body step the config asks for (semi-implicit Euler or RK4)."""
     if config.integrator == "rk4":
         return lambda q, s, fr: dyn.integrate_rk4(q.airframe, s, q.h, q.air_density, q.wind)
     return lambda q, s, fr: dyn.integrate_euler(q.airframe, s, fr, q.h)
@@ -263,7 +264,7 @@ def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | 
 
         integrate = make_mjx_integrator(config, resolve_airframes(airframes, config.n_drones))
     else:
-        integrate = _integrate_jax(config)
+        integrate = jax_integrator(config)
 
     def step(params: SimParams, state: DroneState, command: jax.Array, key: jax.Array) -> DroneState:
         state, inputs = tick_inputs(config, params, state, command, key)
