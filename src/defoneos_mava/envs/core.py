@@ -136,9 +136,11 @@ class SwarmEnv:
 
     @functools.cached_property
     def _nominal(self) -> tuple[sim.SimParams, afm.RandomizationRanges]:
-        """The airframes' nominal parameters and randomisation ranges, read once per env."""
+        """The airframes' nominal parameters and randomisation ranges, read once per env (computed
+        eagerly even when first asked for inside a trace, so no tracer is cached)."""
         spec = afm.load_airframe(self.airframe)
-        return sim.make_params(self.sim_config, [spec] * self.n_agents, dt=TICK_S), afm.randomization_ranges([spec] * self.n_agents)
+        with jax.ensure_compile_time_eval():
+            return sim.make_params(self.sim_config, [spec] * self.n_agents, dt=TICK_S), afm.randomization_ranges([spec] * self.n_agents)
 
     @property
     def obs_size(self) -> int:
