@@ -30,3 +30,11 @@ def test_unknown_backend_is_one_clear_error(tmp_path):
     assert out.returncode == 2
     assert "Traceback" not in out.stderr and "--backends" in out.stderr and "warp" in out.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_env_benchmark_reports_every_id(tmp_path):
+    main(["env", "--ids", "hover-v0", "--worlds", "4", "--ticks", "3", "--repeats", "1", "--output", str(tmp_path), "--machine", "test"])
+    result = json.loads((tmp_path / "env-test.json").read_text())
+    (row,) = result["rows"]
+    assert row["env_id"] == "hover-v0" and row["agent_steps_per_s"] > 0 and row["finite"]
+    assert "| hover-v0 |" in update_readme(tmp_path).read_text()

@@ -37,6 +37,13 @@ def parser() -> argparse.ArgumentParser:
     ph.add_argument("--repeats", type=int, default=5)
     ph.add_argument("--output", type=Path, default=Path("benchmarks"))
     ph.add_argument("--machine", default=None, help="name in the output file (default: detected)")
+    ev = sub.add_parser("env", help="env steps: agent-steps/s for each registered id")
+    ev.add_argument("--ids", default=None, help="comma list of registered ids (default: all)")
+    ev.add_argument("--worlds", type=int, default=1024)
+    ev.add_argument("--ticks", type=int, default=50)
+    ev.add_argument("--repeats", type=int, default=3)
+    ev.add_argument("--output", type=Path, default=Path("benchmarks"))
+    ev.add_argument("--machine", default=None)
     tb = sub.add_parser("table", help="rewrite the generated tables in benchmarks/README.md from the JSON files")
     tb.add_argument("--dir", type=Path, default=Path("benchmarks"))
     return p
@@ -82,23 +89,53 @@ def run_physics(args: argparse.Namespace) -> dict:
                 ratios.append({"backend": j["backend"], "fused_block": j["fused_block"], "drones_per_world": r["drones_per_world"], "worlds": r["worlds"], "over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"]})
     for q in ratios:
         print(f"{q['backend']}/mjx throughput at {q['drones_per_world']} drones x {q['worlds']} worlds: {q['over_mjx']:.1f}x")
-    machine = args.machine or machine_name()
     result = {
         "benchmark": "physics",
         "unit": "drone-ticks/s (one drone, one 50 ms tick, controller and all substeps)",
-        "machine": machine,
+        "machine": args.machine or machine_name(),
         "commit": git_commit(Path.cwd()),
         "environment": environment_record(),
         "peak_memory_bytes": peak_memory_bytes(),
         "rows": rows,
         "over_mjx": ratios,
     }
-    args.output.mkdir(parents=True, exist_ok=True)
-    out = args.output / f"physics-{machine}.json"
+    write_result(args.output, "physics", result)
+    return result
+
+
+def write_result(output: Path, name: str, result: dict) -> Path:
+    output.mkdir(parents=True, exist_ok=True)
+    out = output / f"{name}-{result['machine']}.json"
     tmp = out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=2))
     tmp.replace(out)
     print(f"wrote {out}")
+    return out
+
+
+def run_env(args: argparse.Namespace) -> dict:
+    from ..envs.registry import REGISTRY
+    from . import env as env_bench
+    from .common import environment_record, git_commit, machine_name
+
+    ids = [i for i in (args.ids.split(",") if args.ids else sorted(REGISTRY)) if i]
+    unknown = [i for i in ids if i not in REGISTRY]
+    if unknown:
+        raise UserError(f"unknown env id(s) {unknown}", field="--ids", fix=f"use some of {sorted(REGISTRY)}")
+    rows = []
+    for env_id in ids:
+        row = env_bench.measure(env_id, args.worlds, args.ticks, args.repeats)
+        rows.append(row)
+        print(f"{env_id:14s} agents={row['agents']:2d} worlds={row['worlds']:7d}  {row['agent_steps_per_s']:.3e} agent-steps/s (compile {row['compile_s']:.1f} s)", flush=True)
+    result = {
+        "benchmark": "env",
+        "unit": "agent-steps/s (one agent, one 50 ms step: physics, sensing, comms, task, reward, observation, auto-reset)",
+        "machine": args.machine or machine_name(),
+        "commit": git_commit(Path.cwd()),
+        "environment": environment_record(),
+        "rows": rows,
+    }
+    write_result(args.output, "env", result)
     return result
 
 
@@ -107,6 +144,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     if args.bench == "physics":
         run_physics(args)
+    elif args.bench == "env":
+        run_env(args)
     elif args.bench == "table":
         from .table import update_readme
 

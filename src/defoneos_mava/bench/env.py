@@ -1,0 +1,51 @@
+"""Env throughput in agent-steps/s: one agent advanced one 50 ms step with its observation,
+reward and auto-reset included, for each registered id. Random actions in [-1, 1]."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from ..envs.core import AutoReset
+from ..envs.registry import make
+
+
+def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any]:
+    from .common import peak_memory_bytes, time_call
+
+    env, params = make(env_id)
+    wrapped = AutoReset(env)
+    state0 = jax.jit(jax.vmap(lambda k: wrapped.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
+    step = jax.vmap(wrapped.step)
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
+            s = step(s, a)
+            return s, jnp.sum(s.info["episode_finished"])
+
+        return jax.lax.scan(body, state, jax.random.split(key, ticks))
+
+    t0 = time.perf_counter()
+    compiled = run.lower(state0, jax.random.PRNGKey(1)).compile()
+    compile_s = time.perf_counter() - t0
+    keys = iter(jax.random.split(jax.random.PRNGKey(2), repeats + 1))
+    median, times = time_call(lambda: compiled(state0, next(keys)), repeats)
+    final, finished = compiled(state0, jax.random.PRNGKey(3))
+    return {
+        "env_id": env_id,
+        "agents": env.n_agents,
+        "worlds": worlds,
+        "ticks": ticks,
+        "compile_s": round(compile_s, 3),
+        "median_s": median,
+        "times_s": times,
+        "agent_steps_per_s": worlds * env.n_agents * ticks / median,
+        "episodes_finished": int(finished.sum()),
+        "finite": bool(jnp.all(jnp.isfinite(final.obs.agents_view))),
+        "process_peak_memory_bytes": peak_memory_bytes(),
+    }
