@@ -71,8 +71,9 @@ def test_observation_sizes_and_masked_team_slots():
     assert view.shape == (2, 120)
     assert np.all(view[1] == 0.0) and float(state.reward[1]) == 0.0
     assert not bool(state.obs.action_mask[1])
-    # The leader sees no teammate: every neighbour slot is empty.
+    # The leader sees no teammate: every neighbour slot is empty; the masked drone is parked away.
     assert np.all(view[0, 30:90] == 0.0)
+    assert float(jnp.linalg.norm(state.sim.pos[1] - state.sim.pos[0])) > 1000.0
     assert state.obs.global_state.shape == (env.global_size,)
 
 

@@ -189,6 +189,10 @@ class SwarmEnv:
             sensors=params.sensors,
         )
         task, pos, yaw = self.task.spawn(k_task, params)
+        # Drones outside this stage's team wait far from the mission, 50 m apart, so they are
+        # never seen, never collide and never count; their actions are forced to zero.
+        parked = jnp.stack([jnp.full((self.n_agents,), 1e4), 50.0 * jnp.arange(self.n_agents), jnp.full((self.n_agents,), -20.0)], -1)
+        pos = jnp.where(params.team_mask[:, None], pos, parked)
         drones = sim.init_state(sim_params, pos, yaw)
         meas = sense(sim_params.sensors, drones, k_sense)
         comms = Comms(

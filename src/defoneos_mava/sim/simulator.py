@@ -60,8 +60,8 @@ class SimConfig:
         ):
             if getattr(self, name) not in allowed:
                 raise UserError(f"{getattr(self, name)!r} is not one of {allowed}", field=name)
-        if self.backend != "jax" and self.integrator != "euler":
-            raise UserError(f"the {self.backend} backend integrates with semi-implicit Euler only", field="integrator", fix="use integrator='euler'")
+        if self.backend == "mjx" and self.integrator != "euler":
+            raise UserError("the mjx backend integrates with MuJoCo's semi-implicit Euler only", field="integrator", fix="use integrator='euler'")
 
 
 @pytree_dataclass
