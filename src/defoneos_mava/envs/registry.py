@@ -13,6 +13,7 @@ from ..sim.environment import perfect_sensors
 from .core import EnvParams, SwarmEnv
 from .formation import Formation
 from .hover import Hover
+from .search import Search
 from .waypoint import Waypoint
 
 # GPS, velocity, attitude, gyro and accelerometer noise of a small PX4 vehicle's estimator.
@@ -38,10 +39,16 @@ def _formation() -> tuple[SwarmEnv, EnvParams]:
     return env, env.default_params(wind_max=5.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.3, randomization=1.0)
 
 
+def _search() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Search(4), 4, airframe="crazyflie")
+    return env, env.default_params(wind_max=4.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.1, randomization=1.0)
+
+
 REGISTRY: dict[str, Callable[[], tuple[SwarmEnv, EnvParams]]] = {
     "hover-v0": _hover,
     "waypoint-v0": _waypoint,
     "formation-v0": _formation,
+    "search-v0": _search,
 }
 
 
