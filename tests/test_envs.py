@@ -130,3 +130,33 @@ def test_unknown_env_id_is_a_user_error():
 
 def test_observation_docs_are_generated_from_the_slot_table():
     assert (ROOT / "docs" / "observations.md").read_text() == obs.markdown_table()
+
+
+ENV_SCRIPT = r"""
+import hashlib, sys
+import jax, jax.numpy as jnp, numpy as np
+from defoneos_mava.envs.registry import make
+env, params = make(sys.argv[1])
+state = env.reset(jax.random.PRNGKey(int(sys.argv[2])), params)
+step = jax.jit(env.step)
+digest = hashlib.sha256()
+for t in range(30):
+    state = step(state, jnp.full((env.n_agents, 4), 0.2) * jnp.sin(t / 5.0))
+    for leaf in jax.tree_util.tree_leaves(state):
+        digest.update(np.asarray(leaf).tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_reset_and_step_bit_identical_in_two_fresh_processes():
+    import os
+    import subprocess
+    import sys
+
+    def run(env_id: str, seed: int) -> str:
+        out = subprocess.run([sys.executable, "-c", ENV_SCRIPT, env_id, str(seed)], capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=300)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip().splitlines()[-1]
+
+    assert run("formation-v0", 5) == run("formation-v0", 5)
+    assert run("formation-v0", 5) != run("formation-v0", 6)
