@@ -79,6 +79,8 @@ def run_physics(args: argparse.Namespace) -> dict:
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
                         flush=True,
                     )
+    if not rows:
+        raise UserError("no benchmark row ran (every backend failed; see the lines above)", field="--backends")
     # MJX-to-JAX ratio at matched sizes.
     ratios = []
     for r in rows:
