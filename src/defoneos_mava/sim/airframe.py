@@ -216,12 +216,15 @@ def allocation_matrix(x: jax.Array, y: jax.Array, rotor_dir: jax.Array, km: jax.
     return jnp.stack([ones, -y, x, rotor_dir * km[..., None]], axis=-2)
 
 
-def derive(params: AirframeParams) -> AirframeParams:
-    """Recompute the quantities that follow from the others (after randomisation)."""
+def derive(params: AirframeParams, *, geometry_changed: bool = True) -> AirframeParams:
+    """Recompute the quantities that follow from the others (after randomisation). The mixer
+    (a 4x4 inverse per drone) depends only on rotor positions, spins and km; when those did not
+    change it is kept, which keeps every env reset cheap."""
     alloc = allocation_matrix(params.rotor_x, params.rotor_y, params.rotor_dir, params.km)
     f_max = params.kf * params.max_rotor_speed**2
     torque_scale = 0.5 * jnp.sum(jnp.abs(alloc[..., 1:, :]), axis=-1) * f_max[..., None]
-    return AirframeParams(**{**vars(params), "mixer": jnp.linalg.inv(alloc), "torque_scale": torque_scale})
+    mixer = jnp.linalg.inv(alloc) if geometry_changed else params.mixer
+    return AirframeParams(**{**vars(params), "mixer": mixer, "torque_scale": torque_scale})
 
 
 def airframe_params(specs: AirframeSpec | list[AirframeSpec]) -> AirframeParams:
@@ -301,4 +304,4 @@ def randomize(params: AirframeParams, ranges: RandomizationRanges, key: jax.Arra
             "drag_quadratic": params.drag_quadratic * drag[:, None],
         }
     )
-    return derive(out)
+    return derive(out, geometry_changed=False)  # positions, spins and km are not randomised
