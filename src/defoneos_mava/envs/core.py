@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from ..sim import airframe as afm
 from ..sim import simulator as sim
-from ..sim.controller import VELOCITY_BOUNDS  # noqa: F401  (re-exported for the tasks)
+from ..sim.controller import VELOCITY_BOUNDS
 from ..sim.environment import EnvironmentParams, Measurement, SensorParams, calm_environment, perfect_sensors, sense
 from ..sim.state import DroneState
 from ..struct import pytree_dataclass, replace
@@ -28,6 +28,12 @@ from . import observations as obs
 
 TICK_S = 0.05
 EPISODE_S = 60.0
+
+
+def velocity_action(vel: jax.Array) -> jax.Array:
+    """(N, 4) normalised actions for velocity setpoints ``vel`` (N, 3) in m/s, zero yaw rate:
+    the inverse of the scaling ``SwarmEnv.step`` applies (scripted baselines use it)."""
+    return jnp.concatenate([vel, jnp.zeros((vel.shape[0], 1), vel.dtype)], axis=-1) / jnp.asarray(VELOCITY_BOUNDS)
 
 
 @pytree_dataclass

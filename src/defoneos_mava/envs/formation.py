@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from ..struct import pytree_dataclass
 from . import observations as obs
-from .core import VELOCITY_BOUNDS, EnvParams, EnvState, TaskStep
+from .core import EnvParams, EnvState, TaskStep, velocity_action
 
 MISSION_SCALE = 10.0
 
@@ -148,4 +148,4 @@ class Formation:
         lead = rel / jnp.maximum(jnp.linalg.norm(rel, axis=-1, keepdims=True), 1e-6) * jnp.clip(jnp.linalg.norm(rel, axis=-1, keepdims=True), 0.0, 5.0)
         follow = leader_vel + 1.2 * rel
         vel = jnp.clip(jnp.where(is_leader, lead, follow), -8.0, 8.0)
-        return jnp.concatenate([vel, jnp.zeros((vel.shape[0], 1))], -1) / jnp.asarray(VELOCITY_BOUNDS)
+        return velocity_action(vel)

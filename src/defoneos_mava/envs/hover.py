@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from ..struct import pytree_dataclass
 from . import observations as obs
-from .core import EnvParams, EnvState, TaskStep, VELOCITY_BOUNDS
+from .core import EnvParams, EnvState, TaskStep, velocity_action
 
 MISSION_SCALE = 10.0
 
@@ -102,4 +102,4 @@ class Hover:
         """Proportional position hold from the observation alone: v = 1.0/s * (hold - estimate)."""
         rel = state.obs.agents_view[:, obs.OBS_MISSION : obs.OBS_MISSION + 3] * MISSION_SCALE
         vel = jnp.clip(1.0 * rel, -3.0, 3.0)
-        return jnp.concatenate([vel, jnp.zeros((vel.shape[0], 1))], axis=-1) / jnp.asarray(VELOCITY_BOUNDS)
+        return velocity_action(vel)

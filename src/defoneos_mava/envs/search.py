@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from ..struct import pytree_dataclass
 from . import observations as obs
-from .core import TICK_S, VELOCITY_BOUNDS, EnvParams, EnvState, TaskStep
+from .core import EnvParams, EnvState, TICK_S, TaskStep, velocity_action
 
 
 @pytree_dataclass
@@ -87,9 +87,10 @@ class Search:
         strip = tp.area / n
         lane_e = (jnp.arange(n)[:, None] * strip + (jnp.arange(lanes)[None, :] + 0.5) * strip / lanes) - tp.area / 2
         south, north = centre[0] - tp.area / 2, centre[0] + tp.area / 2
-        ends = jnp.where((jnp.arange(lanes) % 2 == 0)[None, :, None], jnp.array([0, 1]), jnp.array([1, 0]))  # alternate directions
-        north_of = jnp.where(ends == 0, south, north)  # (1, lanes, 2)
-        pts_n = jnp.broadcast_to(north_of, (n, lanes, 2)).reshape(n, 2 * lanes)
+        # Each lane runs south to north or back, alternately: its two end points' north values.
+        northbound = (jnp.arange(lanes) % 2 == 0)[None, :, None]
+        lane_n = jnp.where(northbound, jnp.array([south, north]), jnp.array([north, south]))  # (1, lanes, 2)
+        pts_n = jnp.broadcast_to(lane_n, (n, lanes, 2)).reshape(n, 2 * lanes)
         pts_e = jnp.repeat(lane_e + centre[1], 2, axis=1)
         return jnp.stack([pts_n, pts_e, jnp.full_like(pts_n, -tp.search_alt)], -1)
 
@@ -212,4 +213,4 @@ class Search:
         m = state.obs.agents_view[:, obs.OBS_MISSION : obs.OBS_MISSION + 3] * obs.POS_SCALE
         dist = jnp.linalg.norm(m, axis=-1, keepdims=True)
         vel = m / jnp.maximum(dist, 1e-6) * jnp.clip(1.5 * dist, 0.0, 8.0)
-        return jnp.concatenate([vel, jnp.zeros((vel.shape[0], 1))], -1) / jnp.asarray(VELOCITY_BOUNDS)
+        return velocity_action(vel)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from ..struct import pytree_dataclass
 from . import observations as obs
-from .core import VELOCITY_BOUNDS, EnvParams, EnvState, TaskStep
+from .core import EnvParams, EnvState, TaskStep, velocity_action
 
 RANGE_SCALE = 100.0
 
@@ -135,4 +135,4 @@ class Waypoint:
         m = state.obs.agents_view[:, obs.OBS_MISSION : obs.OBS_MISSION + 4]
         bearing, rng = m[:, :3], m[:, 3:4] * RANGE_SCALE
         vel = bearing * jnp.clip(0.8 * rng, 0.0, 6.0)
-        return jnp.concatenate([vel, jnp.zeros((vel.shape[0], 1))], -1) / jnp.asarray(VELOCITY_BOUNDS)
+        return velocity_action(vel)
