@@ -160,6 +160,8 @@ class SubstepInputs:
     alpha_up: jax.Array  # (D,) 1 - exp(-h / tau_up)
     alpha_down: jax.Array
     inv_disc_speed: jax.Array  # (D,) 1 / sqrt(2 rho A)
+    f_max: jax.Array  # (D,) N, one rotor's thrust at full speed
+    thr_hover: jax.Array  # (D,) normalised collective thrust that holds the weight
 
 
 Integrate = Callable[[SubstepInputs, DroneState, dyn.Forces], DroneState]
@@ -176,12 +178,11 @@ def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[V
     """Run the controller cascade: rotor-speed targets and the updated controller state."""
     af, cp, command, h = q.airframe, q.controller, q.command, q.h
     airborne = s.pos.z < -1e-3
-    f_max = af.kf * af.max_rotor_speed**2
+    f_max = q.f_max
     vel_int = s.ctrl.vel_int
     if config.action_mode == "velocity":
-        thr_hover = ctl.hover_thrust(cp, af.mass, 4.0 * f_max)
         vel_sp = Vec(command[0], command[1], command[2])
-        thr_sp, vel_int = ctl.velocity_control(cp, vel_sp, s.vel, s.accel, vel_int, thr_hover, airborne, h)
+        thr_sp, vel_int = ctl.velocity_control(cp, vel_sp, s.vel, s.accel, vel_int, q.thr_hover, airborne, h)
         # PX4 offboard velocity + yaw rate: the yaw setpoint is the current heading.
         cos_yaw, sin_yaw = m3.heading(s.quat)
         q_sp = ctl.thrust_to_attitude(thr_sp, cos_yaw, sin_yaw)
@@ -215,9 +216,11 @@ def tick_inputs(config: SimConfig, params: SimParams, state: DroneState, command
     af = airframe_to_soa(params.airframe)
     h = jnp.broadcast_to(params.dt / config.substeps, (n,))
     rho = jnp.broadcast_to(env.air_density, (n,))
+    controller = m3.split_fields(params.controller, ctl.ControllerParams.VECTOR_FIELDS)
+    f_max = af.kf * af.max_rotor_speed**2
     inputs = SubstepInputs(
         airframe=af,
-        controller=m3.split_fields(params.controller, ctl.ControllerParams.VECTOR_FIELDS),
+        controller=controller,
         command=Vec.of(clip_command(config, command)),
         wind=Vec.of(wind_at(env, state)),
         h=h,
@@ -226,6 +229,8 @@ def tick_inputs(config: SimConfig, params: SimParams, state: DroneState, command
         alpha_down=1.0 - jnp.exp(-h / af.tau_down),
         # (a vacuum, air_density = 0, is allowed in tests: rotors there make no thrust to pay for)
         inv_disc_speed=1.0 / jnp.sqrt(jnp.maximum(2.0 * rho * af.rotor_area, 1e-9)),
+        f_max=f_max,
+        thr_hover=ctl.hover_thrust(controller, af.mass, 4.0 * f_max),
     )
     return state, inputs
 
