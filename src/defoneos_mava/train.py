@@ -1,17 +1,15 @@
-"""``python -m defoneos_mava.train``: train a shared MAPPO policy through a YAML curriculum.
-
-The command line below is the trainer's interface. The learner and the curriculum runner
-arrive with the MAPPO/curriculum issue (#4); until then a run stops with a clear message
-instead of pretending to train.
-"""
+"""``python -m defoneos_mava.train``: train a shared MAPPO policy through a YAML curriculum,
+stage by stage, gated on evaluation. Exit status: 0 every stage passed; 2 a user error (bad
+file, bad flag, nothing to resume); 3 a stage failed its gate; 4 training diverged (NaN/Inf)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from .errors import UserError, exit_on_user_error
+from .errors import exit_on_user_error
 
 
 def parser() -> argparse.ArgumentParser:
@@ -21,20 +19,38 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--curriculum", type=Path, default=Path("curricula/counter-drone-v1.yaml"), help="curriculum YAML file")
     p.add_argument("--stages", default=None, help="comma-separated stage ids to run (default: all)")
-    p.add_argument("--output", type=Path, default=Path("runs/latest"), help="run directory")
+    p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<curriculum name>)")
     p.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoint")
-    p.add_argument("--preset", choices=["smoke", "full"], default="smoke", help="budget preset")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", choices=["smoke", "full"], default="smoke", help="learner sizes: smoke fits a CPU, full one H100/H200")
+    p.add_argument("--seed", type=int, default=None, help="run seed (default: the curriculum's)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="chunks between checkpoints (default: by preset)")
+    p.add_argument("--from-run", type=Path, default=None, help="a finished run folder whose stages can serve init_from")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     return p
 
 
 @exit_on_user_error
 def main(argv: list[str] | None = None) -> None:
-    parser().parse_args(argv)
-    raise UserError(
-        "the trainer is not implemented in this build (it lands with issue #4, MAPPO and the curriculum runner)",
-        fix="for now, the physics core can be exercised with `scripts/bench physics` and `python -m defoneos_mava.sim airframe strix`",
+    args = parser().parse_args(argv)
+    # Compiled executables are kept between runs (a re-run of a stage skips most of the compile).
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path.home() / ".cache" / "defoneos-mava" / "xla"))
+    # Imported here so that --help answers without loading JAX.
+    from .curriculum.runner import RunOptions, StageFailed, TrainingDiverged, run
+    from .curriculum.schema import load_curriculum
+
+    output = args.output or Path("runs") / load_curriculum(args.curriculum).name
+    options = RunOptions(
+        curriculum=args.curriculum, output=output, stages=args.stages, resume=args.resume, preset=args.preset,
+        seed=args.seed, checkpoint_every=args.checkpoint_every, from_run=args.from_run, progress=not args.no_progress and sys.stderr.isatty(),
     )
+    try:
+        results = run(options)
+    except (StageFailed, TrainingDiverged) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(err.exit_code)
+    for r in results:
+        print(f"{r['id']}: {r['gate_summary']} ({r['episodes']:,} episodes, {r['wall_s']:.0f} s, {r['agent_steps_per_s']:.3g} agent-steps/s)")
+    print(f"report: {output / 'report.md'}")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ map each field path to its line, so a pydantic error location becomes ``file:lin
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -88,8 +89,17 @@ def validate(model: type[M], data: Any, *, file: str | Path, lines: dict[FieldPa
     try:
         return model.model_validate(data)
     except pydantic.ValidationError as err:
-        first = err.errors()[0]
+        errors = err.errors()
+        # A misspelt key shows up twice: as an unknown key and as a missing one. The unknown
+        # key is where the user's eye should go, with the missing name as the suggestion.
+        first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         loc = tuple(first["loc"])
+        if first["type"] == "extra_forbidden":
+            missing = [str(e["loc"][-1]) for e in errors if e["type"] == "missing" and tuple(e["loc"][:-1]) == loc[:-1]]
+            close = difflib.get_close_matches(str(loc[-1]), missing, n=1)
+            if close:
+                field = ".".join(str(p) for p in loc)
+                raise UserError("unknown key", file=file, line=_nearest_line(lines, loc), field=field, fix=f"did you mean {close[0]!r}?") from None
         field = ".".join(str(p) for p in loc) or "(top level)"
         message = first["msg"].removeprefix("Value error, ")
         if first["type"] not in ("missing",) and "input" in first and not isinstance(first["input"], dict):

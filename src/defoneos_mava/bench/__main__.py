@@ -44,6 +44,14 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--repeats", type=int, default=3)
     ev.add_argument("--output", type=Path, default=Path("benchmarks"))
     ev.add_argument("--machine", default=None)
+    tr = sub.add_parser("train", help="MAPPO updates end to end: agent-steps/s for registered ids")
+    tr.add_argument("--ids", default="formation-v0", help="comma list of registered ids")
+    tr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
+    tr.add_argument("--rollout-len", type=int, default=64)
+    tr.add_argument("--minibatches", type=int, default=4)
+    tr.add_argument("--repeats", type=int, default=3)
+    tr.add_argument("--output", type=Path, default=Path("benchmarks"))
+    tr.add_argument("--machine", default=None)
     tb = sub.add_parser("table", help="rewrite the generated tables in benchmarks/README.md from the JSON files")
     tb.add_argument("--dir", type=Path, default=Path("benchmarks"))
     return p
@@ -141,6 +149,33 @@ def run_env(args: argparse.Namespace) -> dict:
     return result
 
 
+def run_train(args: argparse.Namespace) -> dict:
+    from ..envs.registry import REGISTRY
+    from . import train as train_bench
+    from .common import environment_record, git_commit, machine_name
+
+    ids = [i for i in args.ids.split(",") if i]
+    unknown = [i for i in ids if i not in REGISTRY]
+    if unknown:
+        raise UserError(f"unknown env id(s) {unknown}", field="--ids", fix=f"use some of {sorted(REGISTRY)}")
+    rows = []
+    for env_id in ids:
+        for worlds in args.worlds:
+            row = train_bench.measure(env_id, worlds, args.rollout_len, args.minibatches, args.repeats)
+            rows.append(row)
+            print(f"{env_id:14s} agents={row['agents']:2d} worlds={worlds:6d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
+    result = {
+        "benchmark": "train",
+        "unit": "agent-steps/s of MAPPO training (rollout with the policy, GAE, 4 epochs of minibatch updates)",
+        "machine": args.machine or machine_name(),
+        "commit": git_commit(Path.cwd()),
+        "environment": environment_record(),
+        "rows": rows,
+    }
+    write_result(args.output, "train", result)
+    return result
+
+
 @exit_on_user_error
 def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
@@ -148,6 +183,8 @@ def main(argv: list[str] | None = None) -> None:
         run_physics(args)
     elif args.bench == "env":
         run_env(args)
+    elif args.bench == "train":
+        run_train(args)
     elif args.bench == "table":
         from .table import update_readme
 

@@ -7,6 +7,12 @@ time limit) and ``done`` (termination) are distinct so learners can bootstrap at
 
 Actions are normalised to [-1, 1] per component and scaled to PX4's offboard velocity bounds
 (vx, vy, vz in NED, yaw rate). Each step is one 50 ms control tick of the simulator.
+
+Adversaries (the red team of the contested families) are drones in the same simulation: the
+simulator flies ``n_agents + n_adversaries`` drones, blue first, so every array over drones that
+a task sees (``drones``, ``meas``) has the red team at indices ``n_agents:``. Red is flown by the
+task's scripted ``adversary_policy`` unless ``step`` is given ``adversary_actions`` (self-play:
+a frozen snapshot acting on ``EnvState.opponent_obs``, red's own view in the same layout).
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ class EnvParams:
     comms_dropout: jax.Array  # () probability a neighbour's report is lost in a tick
     randomization: jax.Array  # () scale of the airframes' randomisation ranges (0 = nominal)
     team_mask: jax.Array  # (N,) bool: which agent slots fly this stage
+    adversary_mask: jax.Array  # (M,) bool: which red slots fly this stage
     episode_ticks: jax.Array  # () int32
     task: Any  # the family's own parameters
 
@@ -77,6 +84,7 @@ class EnvState:
     task: Any
     comms: Comms
     obs: Observation
+    opponent_obs: jax.Array  # (M, D) red's own view (tasks with opponent hooks), else (0, D)
     reward: jax.Array  # (N,)
     done: jax.Array  # () bool: terminated (success, failure or hard stop)
     truncated: jax.Array  # () bool: time limit
@@ -101,15 +109,27 @@ class TaskStep:
 
 class Task(Protocol):
     """A task family. Each lives in its own module under ``envs/`` and documents its success
-    predicate, its per-step signals and its ten mission slots."""
+    predicate, its per-step signals and its ten mission slots.
+
+    Families with adversaries also define ``adversaries(params, task, drones, meas) -> (N, 80)``
+    (blue's eight adversary slots, see ``adversary_block``) and
+    ``adversary_policy(state) -> (M, 4)`` (red's scripted actions). Self-play families add
+    ``opponent_mission`` and ``opponent_adversaries`` (the same two blocks from red's side), which
+    makes the env fill ``EnvState.opponent_obs``. A family whose radios or GPS can be jammed
+    defines ``interference(params, task, drones, meas, key) -> (meas, radio_ok (N,))``; one
+    that carries a payload fills slots 100-119 with ``payload(params, task, drones) -> (N, 20)``.
+    """
 
     name: str
     layout: str  # "obs_v1" or "obs_v2"
+    # Signals that are hard-stop events (a rules-of-engagement breach): any tick on which one is
+    # non-zero counts in the episode's ``hard_stops`` metric, and the gate fails a stage on it.
+    hard_stop_signals: tuple[str, ...]
 
     def default_params(self) -> Any: ...
 
     def spawn(self, key: jax.Array, params: EnvParams) -> tuple[Any, jax.Array, jax.Array]:
-        """(task state, start positions (N, 3), start yaws (N,))."""
+        """(task state, start positions (N + M, 3), start yaws (N + M,)), blue first."""
 
     def update(self, params: EnvParams, task: Any, drones: DroneState, meas: Measurement, step: jax.Array, key: jax.Array) -> TaskStep:
         """Advance the task after a tick; ``key`` is for the task's own sensing noise."""
@@ -135,18 +155,30 @@ class SwarmEnv:
     n_agents: int
     airframe: str = "strix"
     substeps: int = 10
+    n_adversaries: int = 0
+    adversary_airframe: str | None = None  # default: the blue airframe
+
+    @property
+    def n_drones(self) -> int:
+        return self.n_agents + self.n_adversaries
 
     @property
     def sim_config(self) -> sim.SimConfig:
-        return sim.SimConfig(n_drones=self.n_agents, substeps=self.substeps)
+        return sim.SimConfig(n_drones=self.n_drones, substeps=self.substeps)
+
+    @property
+    def has_opponent_view(self) -> bool:
+        return hasattr(self.task, "opponent_mission")
 
     @functools.cached_property
     def _nominal(self) -> tuple[sim.SimParams, afm.RandomizationRanges]:
         """The airframes' nominal parameters and randomisation ranges, read once per env (computed
         eagerly even when first asked for inside a trace, so no tracer is cached)."""
-        spec = afm.load_airframe(self.airframe)
+        blue = afm.load_airframe(self.airframe)
+        red = afm.load_airframe(self.adversary_airframe or self.airframe)
+        specs = [blue] * self.n_agents + [red] * self.n_adversaries
         with jax.ensure_compile_time_eval():
-            return sim.make_params(self.sim_config, [spec] * self.n_agents, dt=TICK_S), afm.randomization_ranges([spec] * self.n_agents)
+            return sim.make_params(self.sim_config, specs, dt=TICK_S), afm.randomization_ranges(specs)
 
     @property
     def obs_size(self) -> int:
@@ -154,7 +186,7 @@ class SwarmEnv:
 
     @property
     def global_size(self) -> int:
-        return 16 * self.n_agents + 16
+        return 16 * self.n_drones + 16
 
     def default_params(self, **overrides: Any) -> EnvParams:
         values = dict(
@@ -166,6 +198,7 @@ class SwarmEnv:
             comms_dropout=jnp.float32(0.0),
             randomization=jnp.float32(0.0),
             team_mask=jnp.ones((self.n_agents,), bool),
+            adversary_mask=jnp.ones((self.n_adversaries,), bool),
             episode_ticks=jnp.int32(round(EPISODE_S / TICK_S)),
             task=self.task.default_params(),
         )
@@ -195,21 +228,25 @@ class SwarmEnv:
             sensors=params.sensors,
         )
         task, pos, yaw = self.task.spawn(k_task, params)
-        # Drones outside this stage's team wait far from the mission, 50 m apart, so they are
-        # never seen, never collide and never count; their actions are forced to zero.
-        parked = jnp.stack([jnp.full((self.n_agents,), 1e4), 50.0 * jnp.arange(self.n_agents), jnp.full((self.n_agents,), -20.0)], -1)
-        pos = jnp.where(params.team_mask[:, None], pos, parked)
+        # Drones outside this stage's teams wait far from the mission, 50 m apart (blue to the
+        # east, red to the west), so they are never seen, never collide and never count; their
+        # actions are forced to zero.
+        lane = jnp.concatenate([jnp.arange(self.n_agents), -1.0 - jnp.arange(self.n_adversaries)])
+        parked = jnp.stack([jnp.full((self.n_drones,), 1e4), 50.0 * lane, jnp.full((self.n_drones,), -20.0)], -1)
+        pos = jnp.where(self._fly_mask(params)[:, None], pos, parked)
         drones = sim.init_state(sim_params, pos, yaw)
         meas = sense(sim_params.sensors, drones, k_sense)
+        first = self.task.update(params, task, drones, meas, jnp.int32(0), jax.random.fold_in(k_sense, 1))
+        meas, _ = self._interfere(params, first.task, drones, meas, jax.random.fold_in(k_sense, 2))
+        meas_blue = self._blue(meas)
         comms = Comms(
-            pos=jnp.broadcast_to(meas.pos[None], (self.n_agents, self.n_agents, 3)),
-            vel=jnp.broadcast_to(meas.vel[None], (self.n_agents, self.n_agents, 3)),
+            pos=jnp.broadcast_to(meas_blue.pos[None], (self.n_agents, self.n_agents, 3)),
+            vel=jnp.broadcast_to(meas_blue.vel[None], (self.n_agents, self.n_agents, 3)),
             age=jnp.zeros((self.n_agents, self.n_agents)),
             link=jnp.ones((self.n_agents, self.n_agents), bool),
         )
         zero_n = jnp.zeros((self.n_agents,), jnp.float32)
         # The signals' structure must not change between reset and step (scan carries it).
-        first = self.task.update(params, task, drones, meas, jnp.int32(0), jax.random.fold_in(k_sense, 1))
         task = first.task
         signals = jax.tree_util.tree_map(jnp.zeros_like, first.signals)
         state = EnvState(
@@ -223,37 +260,53 @@ class SwarmEnv:
                 action_mask=params.team_mask,
                 step_count=jnp.int32(0),
             ),
+            opponent_obs=jnp.zeros((self.n_adversaries if self.has_opponent_view else 0, self.obs_size)),
             reward=zero_n,
             done=jnp.asarray(False),
             truncated=jnp.asarray(False),
             success=jnp.asarray(False),
             signals=signals,
-            metrics={"return": jnp.float32(0.0), "crashes": jnp.int32(0)},
+            metrics={"return": jnp.float32(0.0), "crashes": jnp.int32(0), "hard_stops": jnp.int32(0), "outcome": jnp.int32(0)},
             step=jnp.int32(0),
             key=k_next,
             params=params,
             info={},
         )
-        state = replace(state, obs=self._observe(state, meas))
+        state = self._observe_all(state, meas)
         return replace(state, info=episode_info(state, jnp.asarray(False)))
 
-    def step(self, state: EnvState, actions: jax.Array) -> EnvState:
+    def step(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
+        """One tick. ``actions`` (N, 4) fly blue; red flies ``adversary_actions`` (M, 4) when
+        given, else the task's scripted adversary policy."""
         params = state.params
-        key, k_sim, k_sense, k_comms, k_task = jax.random.split(state.key, 5)
-        flying = params.team_mask & ~state.sim.crashed
+        key, k_sim, k_sense, k_comms, k_task, k_jam = jax.random.split(state.key, 6)
+        if self.n_adversaries:
+            red = self.task.adversary_policy(state) if adversary_actions is None else adversary_actions
+            actions = jnp.concatenate([actions, red], axis=0)
+        flying = self._fly_mask(params) & ~state.sim.crashed
         actions = jnp.where(flying[:, None], jnp.clip(actions, -1.0, 1.0), 0.0)
         command = actions * jnp.asarray(VELOCITY_BOUNDS)
         step_fn = sim.make_step(self.sim_config)
         drones = step_fn(state.sim_params, state.sim, command, k_sim)
         meas = sense(state.sim_params.sensors, drones, k_sense)
-        comms = self._exchange(state.comms, meas, params, k_comms)
         t = state.step + 1
         out = self.task.update(params, state.task, drones, meas, t, k_task)
+        meas, radio_ok = self._interfere(params, out.task, drones, meas, k_jam)
+        comms = self._exchange(state.comms, self._blue(meas), radio_ok, params, k_comms)
         truncated = (t >= params.episode_ticks) & ~out.terminated
         done = out.terminated
         reward = jnp.where(params.team_mask, self.task.reward(params, out.signals), 0.0)
-        new_crashes = jnp.sum((drones.crashed & ~state.sim.crashed & params.team_mask).astype(jnp.int32))
-        metrics = {"return": state.metrics["return"] + jnp.sum(reward), "crashes": state.metrics["crashes"] + new_crashes}
+        blue_crashed, was_crashed = drones.crashed[: self.n_agents], state.sim.crashed[: self.n_agents]
+        new_crashes = jnp.sum((blue_crashed & ~was_crashed & params.team_mask).astype(jnp.int32))
+        hard_stop = jnp.zeros((), bool)
+        for name in getattr(self.task, "hard_stop_signals", ()):
+            hard_stop = hard_stop | jnp.any(out.signals[name] > 0)
+        metrics = {
+            "return": state.metrics["return"] + jnp.sum(reward),
+            "crashes": state.metrics["crashes"] + new_crashes,
+            "hard_stops": state.metrics["hard_stops"] + hard_stop.astype(jnp.int32),
+            "outcome": self._outcome(params, out),
+        }
         new = replace(
             state,
             sim=drones,
@@ -268,13 +321,39 @@ class SwarmEnv:
             step=t,
             key=key,
         )
-        return replace(new, obs=self._observe(new, meas))
+        return self._observe_all(new, meas)
+
+    # -- teams -------------------------------------------------------------------------------
+
+    def _fly_mask(self, params: EnvParams) -> jax.Array:
+        """(N + M,) the drones that take part this stage."""
+        return jnp.concatenate([params.team_mask, params.adversary_mask])
+
+    def _blue(self, tree: Any) -> Any:
+        return jax.tree_util.tree_map(lambda a: a[: self.n_agents], tree)
+
+    def _red(self, tree: Any) -> Any:
+        return jax.tree_util.tree_map(lambda a: a[self.n_agents :], tree)
+
+    def _outcome(self, params: EnvParams, out: TaskStep) -> jax.Array:
+        """() int32 for self-play records: 1 win, 0 draw, -1 loss as the task scores the game so
+        far (its ``outcome`` hook); families without one count success as a win, else a draw."""
+        if hasattr(self.task, "outcome"):
+            return jnp.asarray(self.task.outcome(params, out.task), jnp.int32)
+        return out.success.astype(jnp.int32)
+
+    def _interfere(self, params: EnvParams, task: Any, drones: DroneState, meas: Measurement, key: jax.Array) -> tuple[Measurement, jax.Array]:
+        """The task's jamming and spoofing of what blue senses and hears (if it models any)."""
+        if hasattr(self.task, "interference"):
+            return self.task.interference(params, task, drones, meas, key)
+        return meas, jnp.ones((self.n_agents,), bool)
 
     # -- observations ------------------------------------------------------------------------
 
-    def _exchange(self, comms: Comms, meas: Measurement, params: EnvParams, key: jax.Array) -> Comms:
+    def _exchange(self, comms: Comms, meas: Measurement, radio_ok: jax.Array, params: EnvParams, key: jax.Array) -> Comms:
+        """Blue's reports: a link works when neither end is jammed and the packet is not lost."""
         n = self.n_agents
-        heard = jax.random.uniform(key, (n, n)) >= params.comms_dropout
+        heard = (jax.random.uniform(key, (n, n)) >= params.comms_dropout) & radio_ok[:, None] & radio_ok[None, :]
         heard = heard | jnp.eye(n, dtype=bool)
         link = heard & params.team_mask[None, :]
         pos = jnp.where(link[..., None], meas.pos[None], comms.pos)
@@ -282,23 +361,34 @@ class SwarmEnv:
         age = jnp.where(link, 0.0, comms.age + TICK_S)
         return Comms(pos=pos, vel=vel, age=age, link=link)
 
-    def _observe(self, state: EnvState, meas: Measurement) -> jax.Array:
+    def _observe_all(self, state: EnvState, meas: Measurement) -> EnvState:
+        state = replace(state, obs=self._observe(state, meas))
+        if self.has_opponent_view:
+            state = replace(state, opponent_obs=self._observe_opponent(state, meas))
+        return state
+
+    def _own(self, state: EnvState, meas: Measurement, team: slice, comms_health: jax.Array) -> jax.Array:
+        drones, af = state.sim, state.sim_params.airframe
+        time_left = 1.0 - state.step / state.params.episode_ticks
+        v_full = (af.cells * af.cell_v_full)[team]
+        return obs.own_block(meas, -drones.pos[team, 2], time_left, drones.crashed[team], comms_health, v_full)
+
+    def _observe(self, state: EnvState, meas: Measurement) -> Observation:
         params, drones = state.params, state.sim
         n = self.n_agents
-        af = state.sim_params.airframe
+        blue = self._blue(meas)
         others = params.team_mask[None, :] & ~jnp.eye(n, dtype=bool)
         teammates = jnp.maximum(jnp.sum(others, axis=1), 1)
         comms_health = jnp.sum(state.comms.link & others, axis=1) / teammates
-        time_left = 1.0 - state.step / params.episode_ticks
-        own = obs.own_block(meas, -drones.pos[:, 2], time_left, drones.crashed, comms_health, af.cells * af.cell_v_full)
+        own = self._own(state, blue, slice(0, n), comms_health)
         # Each drone sees its teammates as last heard over comms (its own row of the table).
-        rel_pos = state.comms.pos - meas.pos[:, None, :]
-        rel_vel = state.comms.vel - meas.vel[:, None, :]
+        rel_pos = state.comms.pos - blue.pos[:, None, :]
+        rel_vel = state.comms.vel - blue.vel[:, None, :]
         neighbours = obs.nearest_block(
             rel_pos, rel_vel, others, state.comms.link.astype(jnp.float32), jnp.minimum(state.comms.age, 10.0), obs.NEIGHBOURS
         )
         mission = self.task.mission(params, state.task, drones, meas, state.comms)
-        payload = jnp.zeros((n, obs.PAYLOAD_WIDTH))
+        payload = self.task.payload(params, state.task, drones) if hasattr(self.task, "payload") else jnp.zeros((n, obs.PAYLOAD_WIDTH))
         parts = [own, neighbours, mission, payload]
         if self.task.layout == "obs_v2":
             parts.append(self.task.adversaries(params, state.task, drones, meas))
@@ -307,9 +397,25 @@ class SwarmEnv:
         return Observation(
             agents_view=view,
             global_state=self._global_state(state),
-            action_mask=params.team_mask & ~drones.crashed,
+            action_mask=params.team_mask & ~drones.crashed[:n],
             step_count=state.step,
         )
+
+    def _observe_opponent(self, state: EnvState, meas: Measurement) -> jax.Array:
+        """(M, D) red's view in blue's layout: red hears its own team perfectly (the contest is
+        symmetric in everything but who learns)."""
+        params, drones = state.params, state.sim
+        n, m = self.n_agents, self.n_adversaries
+        red = self._red(meas)
+        others = params.adversary_mask[None, :] & ~jnp.eye(m, dtype=bool)
+        own = self._own(state, red, slice(n, n + m), jnp.ones((m,)))
+        rel_pos = red.pos[None, :, :] - red.pos[:, None, :]
+        rel_vel = red.vel[None, :, :] - red.vel[:, None, :]
+        neighbours = obs.nearest_block(rel_pos, rel_vel, others, jnp.ones((m, m)), jnp.zeros((m, m)), obs.NEIGHBOURS)
+        mission = self.task.opponent_mission(params, state.task, drones, meas)
+        adversaries = self.task.opponent_adversaries(params, state.task, drones, meas)
+        view = jnp.concatenate([own, neighbours, mission, jnp.zeros((m, obs.PAYLOAD_WIDTH)), adversaries], axis=-1)
+        return jnp.where(params.adversary_mask[:, None], view, 0.0)
 
     def _global_state(self, state: EnvState) -> jax.Array:
         d = state.sim
@@ -321,12 +427,18 @@ class SwarmEnv:
                 d.omega / obs.RATE_SCALE,
                 d.soc[:, None],
                 d.crashed[:, None].astype(jnp.float32),
-                state.params.team_mask[:, None].astype(jnp.float32),
+                self._fly_mask(state.params)[:, None].astype(jnp.float32),
             ],
             axis=-1,
         )
-        per_agent = jnp.where(state.params.team_mask[:, None], per_agent, 0.0)
+        per_agent = jnp.where(self._fly_mask(state.params)[:, None], per_agent, 0.0)
         return jnp.concatenate([per_agent.reshape(-1), self.task.mission_global(state.params, state.task, d)])
+
+
+def adversary_block(rel: jax.Array, relv: jax.Array, detected: jax.Array, identified: jax.Array, progress: jax.Array) -> jax.Array:
+    """(N, 80): the eight nearest detected adversaries, from relative positions and velocities
+    (N, M, 3) and per-pair detection, identification and capture progress (N, M)."""
+    return obs.nearest_block(rel, relv, detected, identified.astype(jnp.float32), progress.astype(jnp.float32), obs.ADVERSARIES)
 
 
 def episode_info(state: EnvState, finished: jax.Array) -> dict:
@@ -339,6 +451,8 @@ def episode_info(state: EnvState, finished: jax.Array) -> dict:
         "final_global_state": z(state.obs.global_state),
         "episode_return": z(state.metrics["return"]),
         "episode_crashes": z(state.metrics["crashes"]),
+        "episode_hard_stops": z(state.metrics["hard_stops"]),
+        "episode_outcome": z(state.metrics["outcome"]),
         "episode_success": finished & state.success,
         "episode_length": z(state.step),
     }

@@ -22,17 +22,19 @@ def uniform_random(env: SwarmEnv) -> Policy:
 
 
 def run_episode(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, ticks: int) -> EnvState:
-    """One episode of at most ``ticks`` steps (pass ``int(params.episode_ticks)``)."""
+    """One episode of at most ``ticks`` steps (pass ``int(params.episode_ticks)``). Step t's
+    policy key is ``fold_in(policy_key, t)``. The loop stops when the episode ends (under vmap,
+    when every world's has; a finished world holds its final state meanwhile)."""
     k_reset, k_policy = jax.random.split(key)
     state = env.reset(k_reset, params)
 
-    def body(s: EnvState, k: jax.Array):
-        nxt = env.step(s, policy(s, k))
-        over = s.done | s.truncated
-        return jax.tree_util.tree_map(lambda new, old: jnp.where(over, old, new), nxt, s), None
+    def running(s: EnvState) -> jax.Array:
+        return ~(s.done | s.truncated) & (s.step < ticks)
 
-    final, _ = jax.lax.scan(body, state, jax.random.split(k_policy, ticks))
-    return final
+    def body(s: EnvState) -> EnvState:
+        return env.step(s, policy(s, jax.random.fold_in(k_policy, s.step)))
+
+    return jax.lax.while_loop(running, body, state)
 
 
 def run_episodes(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, episodes: int) -> EnvState:

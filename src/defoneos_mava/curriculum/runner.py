@@ -1,0 +1,428 @@
+"""The curriculum runner: stage by stage, train in jitted chunks, gate, transfer, checkpoint.
+
+``run`` reads top to bottom: load and check the curriculum, open (or resume) the run folder,
+then for each stage: build its env and learner, start from scratch or from ``init_from``, and
+loop over chunks (train, check for NaN, log, self-play bookkeeping, gate, checkpoint) until the
+gate passes or the budget and the extra budget are spent. A stage that fails stops the run with
+a non-zero exit; it never silently moves on.
+
+Keys: the run key is ``PRNGKey(seed)``; stage s (its position in the curriculum) uses
+``fold_in(run, s)``; its learner starts from ``fold_in(stage, 0)`` (every training episode key
+descends from there) and gate attempt a evaluates episode i with
+``fold_in(fold_in(fold_in(stage, 1), a), i)``, so evaluation never reuses a training key.
+
+Run folder: ``run.json`` (what was run), ``checkpoints/latest.npz`` (full learner state, host
+progress and the opponent pool, atomically replaced), ``stages/<id>.npz`` (each passed stage's
+networks), ``metrics.jsonl``, ``tensorboard/``, ``results.json``, ``report.md``, ``plots/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pydantic
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from ..envs.core import TICK_S
+from ..errors import UserError
+from ..learn import checkpoint as ckpt
+from ..learn import networks as nets
+from ..learn.mappo import Learner, LearnerState, PPOConfig, ValueNorm, make_evaluator, make_learner
+from ..learn.selfplay import SnapshotPool
+from ..struct import replace
+from .gate import GateResult, judge
+from .report import MetricsLog, write_report
+from .schema import Curriculum, Stage, load_curriculum
+from .stage_env import build_stage_env
+
+# Learner sizes per preset: ``smoke`` fits a laptop CPU, ``full`` one H100/H200. A stage's
+# ``overrides.learner`` goes on top.
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(num_worlds=64, rollout_len=64, updates_per_chunk=4, epochs=4, minibatches=4, learning_rate=1e-3),
+    "full": dict(num_worlds=2048, rollout_len=64, updates_per_chunk=4, epochs=4, minibatches=16, learning_rate=1e-3),
+}
+CHECKPOINT_EVERY = {"smoke": 10, "full": 5}  # chunks
+SNAPSHOT_EVERY = 5  # chunks between frozen self-play snapshots
+
+
+class StageFailed(Exception):
+    exit_code = 3
+
+
+class TrainingDiverged(Exception):
+    exit_code = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    curriculum: Path
+    output: Path
+    stages: str | None = None
+    resume: bool = False
+    preset: str = "smoke"
+    seed: int | None = None
+    checkpoint_every: int | None = None
+    progress: bool = True
+    from_run: Path | None = None  # another run folder whose stages/ may serve init_from
+
+
+@dataclasses.dataclass
+class StageProgress:
+    """Host-side counters of the stage in flight (saved in every checkpoint)."""
+
+    chunk: int = 0
+    episodes: int = 0
+    budget: int = 0
+    phase: str = "train"  # "train", then "extra" after a failed gate at the end of the budget
+    attempts: int = 0
+    window_episodes: int = 0  # training episodes since the last gate attempt
+    window_successes: int = 0
+    wall_s: float = 0.0
+    world_steps: int = 0
+    opponents: list[int] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class RunContext:
+    curriculum: Curriculum
+    options: RunOptions
+    seed: int
+    run: dict
+    log: MetricsLog
+    results: list[dict]
+    tb_step: int = 0
+
+
+# -- the run ----------------------------------------------------------------------------------
+
+
+def run(options: RunOptions) -> list[dict]:
+    curriculum = load_curriculum(options.curriculum)
+    stages = curriculum.select(options.stages, file=options.curriculum)
+    if options.preset not in PRESETS:
+        raise UserError(f"unknown preset {options.preset!r}", field="--preset", fix=f"use one of {sorted(PRESETS)}")
+    seed = curriculum.seed if options.seed is None else options.seed
+    out = options.output
+    run_info = _run_identity(options, curriculum, stages, seed)
+    latest = out / "checkpoints" / "latest.npz"
+    if options.resume:
+        _check_resumable(out, run_info)
+        doc = ckpt.read_document(latest) if latest.exists() else None
+    else:
+        if (out / "run.json").exists():
+            raise UserError("the output folder already holds a run", file=out, fix="pass --resume to continue it, or choose another --output")
+        out.mkdir(parents=True, exist_ok=True)
+        ckpt.atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2).encode())
+        doc = None
+    ctx = RunContext(
+        curriculum=curriculum, options=options, seed=seed, run=run_info,
+        log=MetricsLog(out, offset=doc["jsonl_offset"] if doc else None, purge_step=doc["tb_step"] if doc else None),
+        results=list(doc["results"]) if doc else [], tb_step=doc["tb_step"] if doc else 0,
+    )
+    try:
+        first = doc["stage_index"] if doc else 0
+        for index in range(first, len(stages)):
+            resume_doc = doc if (doc and index == doc["stage_index"] and doc.get("in_stage")) else None
+            result = run_stage(ctx, stages, index, resume_doc)
+            ctx.results.append(result)
+            ckpt.atomic_write_bytes(out / "results.json", json.dumps({"run": run_info, "results": ctx.results}, indent=2).encode())
+            if not result["passed"]:
+                write_report(out, run_info, ctx.results)
+                raise StageFailed(
+                    f"stage {result['id']} did not pass its gate after {result['episodes']:,} episodes (budget plus extra budget): "
+                    f"{result['gate_summary']}. The run stops here; report: {out / 'report.md'}"
+                )
+            _save_between_stages(ctx, index + 1)
+        write_report(out, run_info, ctx.results)
+        return ctx.results
+    finally:
+        ctx.log.close()
+
+
+def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict | None) -> dict:
+    stage = stages[index]
+    opts = ctx.options
+    file = opts.curriculum
+    env, env_params = build_stage_env(stage.env, stage.overrides.env, file)
+    config = _learner_config(opts.preset, stage, file)
+    learner = make_learner(config, env, env_params, devices=_devices(config))
+    stage_key = jax.random.fold_in(jax.random.PRNGKey(ctx.seed), [s.id for s in ctx.curriculum.stages].index(stage.id))
+    evaluate = make_evaluator(env, env_params, stage.eval_episodes)
+    agents = int(np.sum(np.asarray(env_params.team_mask)))
+    pool = SnapshotPool.empty() if learner.selfplay else None
+
+    if resume_doc is not None:
+        state, pool, prog = _restore(ctx, learner, resume_doc)
+        note = resume_doc["note"]
+    else:
+        state = learner.init(jax.random.fold_in(stage_key, 0))
+        state, note = _start_from(ctx, learner, state, stage)
+        prog = StageProgress(budget=stage.episodes)
+        if pool is not None:
+            pool.add(state.actor, "start")
+            prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, 0))
+            state = replace(state, opponents=pool.stacked(prog.opponents))
+
+    every = opts.checkpoint_every or CHECKPOINT_EVERY[opts.preset]
+    gate: GateResult | None = None
+    with _progress_bar(opts.progress) as bar:
+        task = bar.add_task(stage.id, total=prog.budget, completed=prog.episodes, stage=stage.id, updates=0, rate="-", success="-")
+        while True:
+            if prog.episodes >= prog.budget:
+                gate = _attempt_gate(ctx, stage, prog, evaluate, state, stage_key, agents)
+                if gate.passed or prog.phase == "extra":
+                    break
+                prog.phase, prog.budget = "extra", prog.budget + stage.extra_budget
+                bar.update(task, total=prog.budget)
+                if stage.extra_budget == 0:
+                    break
+            t0 = time.perf_counter()
+            state, metrics = learner.update_chunk(state)
+            metrics = jax.device_get(metrics)
+            seconds = time.perf_counter() - t0
+            if not bool(metrics["finite"]):
+                raise TrainingDiverged(f"stage {stage.id}, chunk {prog.chunk + 1}: NaN or Inf in the loss or the parameters; training stopped. {_last_good(opts.output)}")
+            prog.chunk += 1
+            prog.episodes += int(metrics["episodes"])
+            prog.window_episodes += int(metrics["episodes"])
+            prog.window_successes += int(metrics["sum_success"])
+            prog.wall_s += seconds
+            prog.world_steps += config.updates_per_chunk * config.rollout_len * config.num_worlds
+            success = _log_chunk(ctx, stage, prog, metrics, seconds, learner, agents)
+            if pool is not None:
+                _selfplay_bookkeeping(ctx, index, prog, pool, metrics, state, config)
+                state = replace(state, opponents=pool.stacked(prog.opponents))
+            bar.update(task, completed=min(prog.episodes, prog.budget), updates=int(state.updates), rate=f"{learner.agent_steps_per_chunk() / seconds:.3g}", success=f"{success:.2f}")
+            # The gate is tried when the training success rate (stochastic policy) over at least
+            # one round of episodes since the last attempt reaches the threshold, so evaluation
+            # stays a small share of the time and is not retried on every lucky chunk.
+            window = prog.window_episodes >= config.num_worlds
+            if window and prog.window_successes >= stage.success_threshold * prog.window_episodes:
+                gate = _attempt_gate(ctx, stage, prog, evaluate, state, stage_key, agents)
+                if gate.passed:
+                    break
+            if prog.chunk % every == 0:
+                _save_in_stage(ctx, index, learner, state, pool, prog, note)
+
+    assert gate is not None
+    ckpt.save(opts.output / "stages" / f"{stage.id}.npz", {"actor": state.actor, "critic": state.critic, "value_norm": state.value_norm}, {"stage": stage.id, "gate": dataclasses.asdict(gate)})
+    steps = prog.world_steps * agents
+    return {
+        "id": stage.id, "env": stage.env, "passed": gate.passed, "episodes": prog.episodes, "world_steps": prog.world_steps,
+        "agent_steps": steps, "wall_s": prog.wall_s, "agent_steps_per_s": steps / max(prog.wall_s, 1e-9),
+        "threshold": stage.success_threshold, "gate": dataclasses.asdict(gate), "gate_summary": gate.summary(),
+        "attempts": prog.attempts, "note": note, "audit_records": None,
+        "learner": config.model_dump(mode="json"), "elo": pool.document() if pool is not None else None,
+    }
+
+
+# -- pieces of the stage loop -------------------------------------------------------------------
+
+
+def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, state: LearnerState, stage_key: jax.Array, agents: int) -> GateResult:
+    t0 = time.perf_counter()
+    key = jax.random.fold_in(jax.random.fold_in(stage_key, 1), prog.attempts)
+    final = jax.device_get(evaluate(state.actor, key))
+    gate = judge(
+        final.success, final.metrics["return"], np.asarray(final.step) * TICK_S, final.metrics["hard_stops"], final.metrics["crashes"],
+        threshold=stage.success_threshold, agents=agents,
+    )
+    prog.attempts += 1
+    prog.window_episodes = prog.window_successes = 0
+    prog.wall_s += time.perf_counter() - t0
+    record = {"kind": "gate", "stage": stage.id, "attempt": prog.attempts, "stage_episodes": prog.episodes, **dataclasses.asdict(gate)}
+    ctx.log.write(record, ctx.tb_step, {f"{stage.id}/gate_lower_bound": gate.lower_bound, f"{stage.id}/gate_success": gate.success_rate})
+    print(f"[{stage.id}] gate attempt {prog.attempts} after {prog.episodes:,} episodes: {gate.summary()}", flush=True)
+    return gate
+
+
+def _log_chunk(ctx: RunContext, stage: Stage, prog: StageProgress, m: dict, seconds: float, learner: Learner, agents: int) -> float:
+    episodes = float(m["episodes"])
+    per = lambda k: float(m[k]) / episodes if episodes else 0.0
+    success = per("sum_success")
+    mean_len_s = per("sum_length") * TICK_S
+    record = {
+        "kind": "chunk", "stage": stage.id, "chunk": prog.chunk, "stage_episodes": prog.episodes, "episodes": int(episodes),
+        "world_steps": prog.world_steps, "agent_steps_per_s": learner.agent_steps_per_chunk() / seconds, "seconds": seconds,
+        "success_rate": success, "mean_return": per("sum_return"),
+        "mean_reward": per("sum_return") / (max(agents, 1) * mean_len_s) if mean_len_s else 0.0,
+        "hard_stop_episodes": int(m["sum_hard_stops"]), "crashes": int(m["sum_crashes"]),
+        **{k: float(m[k]) for k in ("loss", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")},
+    }
+    ctx.tb_step += 1
+    scalars = {f"{stage.id}/{k}": record[k] for k in ("success_rate", "mean_return", "mean_reward", "loss", "value_loss", "entropy", "approx_kl", "agent_steps_per_s")}
+    ctx.log.write(record, ctx.tb_step, scalars)
+    return success
+
+
+def _selfplay_bookkeeping(ctx: RunContext, index: int, prog: StageProgress, pool: SnapshotPool, m: dict, state: LearnerState, config: PPOConfig) -> None:
+    pool.score(prog.opponents, np.asarray(m["outcomes"]))
+    if prog.chunk % SNAPSHOT_EVERY == 0:
+        pool.add(state.actor, f"chunk{prog.chunk}")
+    prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, prog.chunk))
+    ctx.log.write({"kind": "elo", "chunk": prog.chunk, **pool.document()}, ctx.tb_step, {"selfplay/learner_elo": pool.ratings["learner"]})
+
+
+def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: Stage) -> tuple[LearnerState, str]:
+    """Fresh networks, or the ``init_from`` stage's: the actor widened with zero weights if the
+    observation grew; the critic (and its value normalisation) only if its input is unchanged."""
+    if stage.init_from is None:
+        return state, "Started from freshly initialised networks."
+    folders = [ctx.options.output] + ([ctx.options.from_run] if ctx.options.from_run else [])
+    candidates = [f / "stages" / f"{stage.init_from}.npz" for f in folders]
+    path = next((p for p in candidates if p.exists()), None)
+    if path is None:
+        raise UserError(
+            f"stage {stage.id} starts from {stage.init_from}, which has no final networks in {' or '.join(str(c.parent) for c in candidates)}",
+            file=ctx.options.curriculum, field="init_from",
+            fix=f"run {stage.init_from} first (add it to --stages), or name a run that finished it with --from-run",
+        )
+    shapes = _stage_file_shapes(path)
+    template = {
+        "actor": _resized(state.actor, shapes["actor"]),
+        "critic": _resized(state.critic, shapes["critic"]),
+        "value_norm": state.value_norm,
+    }
+    prev, _ = ckpt.load(path, template)
+    actor = prev["actor"]
+    old_in = nets.input_size(actor)
+    if old_in > learner.actor_input_size:
+        raise UserError(f"stage {stage.id}'s observation ({learner.actor_input_size} inputs) is smaller than {stage.init_from}'s ({old_in})", file=ctx.options.curriculum, field="init_from")
+    if [l["w"].shape[1] for l in actor["layers"]] != [l["w"].shape[1] for l in state.actor["layers"]]:
+        raise UserError(f"stage {stage.id}'s actor_hidden differs from {stage.init_from}'s, so its actor cannot start from it", file=ctx.options.curriculum, field="overrides.learner.actor_hidden")
+    widened = old_in < learner.actor_input_size
+    actor = jax.tree_util.tree_map(jnp.asarray, nets.widen_inputs(actor, learner.actor_input_size))
+    same_critic = jax.tree_util.tree_structure(prev["critic"]) == jax.tree_util.tree_structure(state.critic) and all(
+        a.shape == b.shape for a, b in zip(jax.tree_util.tree_leaves(prev["critic"]), jax.tree_util.tree_leaves(state.critic))
+    )
+    critic, value_norm = (prev["critic"], prev["value_norm"]) if same_critic else (state.critic, state.value_norm)
+    state = learner.adopt(state, actor, jax.tree_util.tree_map(jnp.asarray, critic), jax.tree_util.tree_map(jnp.asarray, value_norm))
+    origin = "" if path.parent.parent == ctx.options.output else f" (from {path.parent.parent})"
+    note = f"Started from {stage.init_from}'s actor{origin}" + (f" (first layer widened from {old_in} to {learner.actor_input_size} inputs with zero weights)" if widened else "")
+    note += " and critic." if same_critic else "; fresh critic (its input, the global state, changed size)."
+    return state, note
+
+
+def _stage_file_shapes(path: Path) -> dict:
+    """Leaf shapes of a stage file, by network, read from its manifest."""
+    out: dict[str, dict[str, list[int]]] = {"actor": {}, "critic": {}}
+    for name, shape in ckpt.leaf_shapes(path).items():
+        for net in out:
+            if name.startswith(f"['{net}']"):
+                out[net][name.removeprefix(f"['{net}']")] = shape
+    return out
+
+
+def _resized(params: dict, shapes: dict[str, list[int]]) -> dict:
+    """A template shaped like the saved network (its layer count and sizes), for loading it."""
+    layers = sorted({int(k.split("][")[1]) for k in shapes if k.startswith("['layers']")})
+    template = {"layers": [{"w": np.zeros(shapes[f"['layers'][{i}]['w']"], np.float32), "b": np.zeros(shapes[f"['layers'][{i}]['b']"], np.float32)} for i in layers]}
+    if "['log_std']" in shapes:
+        template["log_std"] = np.zeros(shapes["['log_std']"], np.float32)
+    return template
+
+
+def _learner_config(preset: str, stage: Stage, file: Path) -> PPOConfig:
+    try:
+        return PPOConfig(**{**PRESETS[preset], **stage.overrides.learner})
+    except pydantic.ValidationError as err:
+        first = err.errors()[0]
+        field = ".".join(str(p) for p in first["loc"]) or "(learner)"
+        raise UserError(first["msg"].removeprefix("Value error, "), file=file, field=f"stages.{stage.id}.overrides.learner.{field}", fix="see PPOConfig in learn/mappo.py for the fields and ranges") from None
+
+
+def _last_good(out: Path) -> str:
+    latest = out / "checkpoints" / "latest.npz"
+    if latest.exists():
+        return f"The last good checkpoint is intact: {latest} (fix the cause, e.g. a smaller learning_rate or reward_scale in overrides.learner, and --resume)."
+    return "No checkpoint had been written yet in this run; nothing was lost but this stage's training."
+
+
+def _devices(config: PPOConfig) -> list | None:
+    devices = jax.local_devices()
+    return devices if len(devices) > 1 and config.num_worlds % len(devices) == 0 else None
+
+
+# -- checkpoints --------------------------------------------------------------------------------
+
+
+def _save_in_stage(ctx: RunContext, index: int, learner: Learner, state: LearnerState, pool: SnapshotPool | None, prog: StageProgress, note: str) -> None:
+    doc = {
+        "stage_index": index, "in_stage": True, "progress": dataclasses.asdict(prog), "note": note,
+        "pool": pool.document() if pool is not None else None, "results": ctx.results,
+        "jsonl_offset": ctx.log.offset, "tb_step": ctx.tb_step,
+    }
+    tree = {"learner": state, "pool": pool.snapshots if pool is not None else []}
+    ckpt.save(ctx.options.output / "checkpoints" / "latest.npz", tree, doc)
+
+
+def _save_between_stages(ctx: RunContext, next_index: int) -> None:
+    doc = {"stage_index": next_index, "in_stage": False, "results": ctx.results, "jsonl_offset": ctx.log.offset, "tb_step": ctx.tb_step}
+    ckpt.save(ctx.options.output / "checkpoints" / "latest.npz", {}, doc)
+
+
+def _restore(ctx: RunContext, learner: Learner, doc: dict) -> tuple[LearnerState, SnapshotPool | None, StageProgress]:
+    template_state = jax.eval_shape(learner.init, jax.random.PRNGKey(0))
+    template_state = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), template_state)
+    pool_doc = doc.get("pool")
+    pool_template = [template_state.actor] * len(pool_doc["names"]) if pool_doc else []
+    tree, _ = ckpt.load(ctx.options.output / "checkpoints" / "latest.npz", {"learner": template_state, "pool": pool_template})
+    state = jax.tree_util.tree_map(jnp.asarray, tree["learner"])
+    pool = None
+    if pool_doc:
+        pool = SnapshotPool(snapshots=list(tree["pool"]), names=list(pool_doc["names"]), ratings=dict(pool_doc["ratings"]), record={k: list(v) for k, v in pool_doc["record"].items()}, capacity=pool_doc["capacity"])
+    return state, pool, StageProgress(**doc["progress"])
+
+
+# -- run identity -------------------------------------------------------------------------------
+
+
+def _run_identity(options: RunOptions, curriculum: Curriculum, stages: list[Stage], seed: int) -> dict:
+    device = jax.devices()[0]
+    return {
+        "curriculum": str(options.curriculum),
+        "curriculum_name": curriculum.name,
+        "curriculum_sha256": hashlib.sha256(Path(options.curriculum).read_bytes()).hexdigest(),
+        "stages": [s.id for s in stages],
+        "preset": options.preset,
+        "seed": seed,
+        "from_run": str(options.from_run) if options.from_run else None,
+        "device": f"{jax.device_count()} x {device.device_kind} ({device.platform})",
+        "jax": jax.__version__,
+    }
+
+
+def _check_resumable(out: Path, run_info: dict) -> None:
+    path = out / "run.json"
+    if not path.exists():
+        raise UserError("no run to resume here (run.json is missing)", file=out, fix="start the run without --resume")
+    before = json.loads(path.read_text())
+    for key in ("curriculum_sha256", "stages", "preset", "seed"):
+        if before.get(key) != run_info[key]:
+            raise UserError(
+                f"this run was started with {key} = {before.get(key)!r}, not {run_info[key]!r}",
+                file=path, fix="resume with the same curriculum file, --stages, --preset and --seed, or start a new --output",
+            )
+
+
+def _progress_bar(enabled: bool) -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.fields[stage]}"),
+        BarColumn(),
+        TextColumn("{task.completed:,.0f}/{task.total:,.0f} episodes"),
+        TextColumn("update {task.fields[updates]}"),
+        TextColumn("{task.fields[rate]} agent-steps/s"),
+        TextColumn("success {task.fields[success]}"),
+        TextColumn("ETA (budget)"),
+        TimeRemainingColumn(),
+        disable=not enabled,
+        transient=False,
+    )

@@ -1,0 +1,89 @@
+"""The curriculum file: stages, their budgets, gates and overrides, validated with pydantic.
+
+A stage names a registered env id (or, once scenario files exist, a scenario), an episode
+budget, the gate (``success_threshold`` over ``eval_episodes`` seeded episodes), where its
+parameters start (``init_from``), overrides of learner hyperparameters and env parameters,
+whether release needs the council (``bft_council``) and how many episodes go in one audit record
+(``audit_every``; the brochure's ``sigil_per_episode`` is accepted as an alias).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import pydantic
+
+from ..errors import UserError
+from ..yamlio import read_yaml, validate
+
+
+class StageOverrides(pydantic.BaseModel):
+    model_config = pydantic.ConfigDict(extra="forbid")
+
+    learner: dict[str, Any] = {}  # PPOConfig fields
+    env: dict[str, Any] = {}  # EnvParams fields; "task.<name>" for the family's own; "team_size"
+
+
+class Stage(pydantic.BaseModel):
+    model_config = pydantic.ConfigDict(extra="forbid", populate_by_name=True)
+
+    id: str = pydantic.Field(pattern=r"^[a-z0-9_]+$")
+    env: str
+    episodes: int = pydantic.Field(gt=0, description="training budget in episodes")
+    success_threshold: float = pydantic.Field(gt=0.0, le=1.0)
+    eval_episodes: int = pydantic.Field(500, ge=10)
+    extra_episodes: int | None = pydantic.Field(None, ge=0, description="budget after a failed gate; default half of episodes")
+    init_from: str | None = None
+    overrides: StageOverrides = StageOverrides()
+    bft_council: Literal["required", "optional", "none"] = "none"
+    audit_every: int = pydantic.Field(100, gt=0, alias="sigil_per_episode", description="episodes per audit record")
+    description: str = ""
+
+    @property
+    def extra_budget(self) -> int:
+        return self.episodes // 2 if self.extra_episodes is None else self.extra_episodes
+
+
+class Curriculum(pydantic.BaseModel):
+    model_config = pydantic.ConfigDict(extra="forbid")
+
+    name: str
+    version: str | float | int = "1"
+    description: str = ""
+    seed: int = 0
+    stages: list[Stage] = pydantic.Field(min_length=1)
+
+    def stage(self, stage_id: str) -> Stage:
+        for s in self.stages:
+            if s.id == stage_id:
+                return s
+        raise KeyError(stage_id)
+
+    def select(self, ids: str | None, *, file: str | Path) -> list[Stage]:
+        """The stages to run, in curriculum order (``ids``: comma-separated, or all)."""
+        if not ids:
+            return list(self.stages)
+        wanted = [i.strip() for i in ids.split(",") if i.strip()]
+        known = [s.id for s in self.stages]
+        for w in wanted:
+            if w not in known:
+                raise UserError(f"unknown stage {w!r}", file=file, field="--stages", fix=f"use some of {known}")
+        return [s for s in self.stages if s.id in wanted]
+
+
+def load_curriculum(path: str | Path) -> Curriculum:
+    data, lines = read_yaml(path)
+    curriculum = validate(Curriculum, data, file=path, lines=lines)
+    seen: set[str] = set()
+    for i, stage in enumerate(curriculum.stages):
+        if stage.id in seen:
+            raise UserError(f"stage id {stage.id!r} appears twice", file=path, line=lines.get(("stages", i, "id")), field=f"stages.{i}.id", fix="give every stage its own id")
+        if stage.init_from is not None and stage.init_from not in seen:
+            raise UserError(
+                f"stage {stage.id!r} starts from {stage.init_from!r}, which is not an earlier stage",
+                file=path, line=lines.get(("stages", i, "init_from")), field=f"stages.{i}.init_from",
+                fix=f"use one of {sorted(seen) or 'the earlier stages (none here)'} or null",
+            )
+        seen.add(stage.id)
+    return curriculum
