@@ -194,3 +194,30 @@ def _stage_template(path: Path) -> dict:
     shapes = _stage_file_shapes(path)
     z = np.float32(0)
     return {"actor": _resized({}, shapes["actor"]), "critic": _resized({}, shapes["critic"]), "value_norm": ValueNorm(mean=z, var=z, count=z)}
+
+
+def test_s2_starts_above_a_fresh_policy_after_s1_transfer(tmp_path):
+    import jax
+
+    from defoneos_mava.curriculum.runner import RunContext, RunOptions, _start_from
+    from defoneos_mava.curriculum.schema import Stage
+    from defoneos_mava.envs.registry import make
+    from defoneos_mava.learn.mappo import PPOConfig, make_evaluator, make_learner
+
+    learner = "{num_worlds: 32, rollout_len: 32, updates_per_chunk: 4, epochs: 4, minibatches: 4, learning_rate: 1.0e-3}"
+    cur = tiny_curriculum(tmp_path, "name: t\nstages:\n" + hover_stage("s1", episodes=3000, threshold=0.6, learner=learner).replace("episode_ticks: 100", "episode_ticks: 400"))
+    run = tmp_path / "run"
+    out = train(cur, run, timeout=900)
+    assert out.returncode == 0, out.stderr
+
+    env, params = make("waypoint-v0")
+    s2 = make_learner(PPOConfig(num_worlds=8, rollout_len=8), env, params)
+    fresh = s2.init(jax.random.PRNGKey(0))
+    ctx = RunContext(curriculum=None, options=RunOptions(curriculum=cur, output=run), seed=0, run={}, log=None, results=[])
+    moved, note = _start_from(ctx, s2, fresh, Stage(id="s2", env="waypoint-v0", episodes=1, success_threshold=0.5, init_from="s1"))
+    assert "s1's actor" in note
+    evaluate = make_evaluator(env, params, 50)
+    key = jax.random.PRNGKey(77)
+    transferred_rate = float(evaluate(moved.actor, key).success.mean())
+    fresh_rate = float(evaluate(fresh.actor, key).success.mean())
+    assert transferred_rate > fresh_rate, (transferred_rate, fresh_rate)

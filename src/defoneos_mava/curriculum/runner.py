@@ -151,6 +151,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
     stage = stages[index]
     opts = ctx.options
     file = opts.curriculum
+    setup_started = time.perf_counter()
     env, env_params = build_stage_env(stage.env, stage.overrides.env, file)
     config = _learner_config(opts.preset, stage, file)
     learner = make_learner(config, env, env_params, devices=_devices(config))
@@ -171,6 +172,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
             prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, 0))
             state = replace(state, opponents=pool.stacked(prog.opponents))
 
+    prog.wall_s += time.perf_counter() - setup_started  # building, compiling init, transfer
     every = opts.checkpoint_every or CHECKPOINT_EVERY[opts.preset]
     gate: GateResult | None = None
     with _progress_bar(opts.progress) as bar:

@@ -115,7 +115,9 @@ class Task(Protocol):
     (blue's eight adversary slots, see ``adversary_block``) and
     ``adversary_policy(state) -> (M, 4)`` (red's scripted actions). Self-play families add
     ``opponent_mission`` and ``opponent_adversaries`` (the same two blocks from red's side), which
-    makes the env fill ``EnvState.opponent_obs``. A family whose radios or GPS can be jammed
+    makes the env fill ``EnvState.opponent_obs``; ``mirror_view``/``mirror_actions`` (turning
+    red's view into the one blue would have, and actions back, so a blue snapshot can fly red);
+    and ``outcome(params, task) -> () int`` (1 blue win, 0 draw, -1 loss) for the Elo records. A family whose radios or GPS can be jammed
     defines ``interference(params, task, drones, meas, key) -> (meas, radio_ok (N,))``; one
     that carries a payload fills slots 100-119 with ``payload(params, task, drones) -> (N, 20)``.
     """
@@ -472,8 +474,8 @@ class AutoReset:
     def reset(self, key: jax.Array, params: EnvParams | None = None) -> EnvState:
         return self.env.reset(key, params)
 
-    def step(self, state: EnvState, actions: jax.Array) -> EnvState:
-        nxt = self.env.step(state, actions)
+    def step(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
+        nxt = self.env.step(state, actions, adversary_actions)
         over = nxt.done | nxt.truncated
         fresh = self.env.reset(nxt.key, nxt.params)
         out = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), fresh, nxt)

@@ -59,6 +59,7 @@ class Formation:
     n_waypoints: int = 3
     name: str = "formation"
     layout: str = "obs_v1"
+    hard_stop_signals: tuple[str, ...] = ()
 
     def default_params(self) -> FormationParams:
         f = jnp.float32

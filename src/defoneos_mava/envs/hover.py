@@ -50,6 +50,7 @@ class Hover:
     n_agents: int = 1
     name: str = "hover"
     layout: str = "obs_v1"
+    hard_stop_signals: tuple[str, ...] = ()
 
     def default_params(self) -> HoverParams:
         f = jnp.float32

@@ -11,8 +11,13 @@ from collections.abc import Callable
 from ..errors import UserError
 from ..sim.environment import perfect_sensors
 from .core import EnvParams, SwarmEnv
+from .contest import Contest
+from .escort import Escort
 from .formation import Formation
 from .hover import Hover
+from .intercept import Intercept
+from .patrol import Patrol
+from .payload import Payload
 from .search import Search
 from .waypoint import Waypoint
 
@@ -44,11 +49,50 @@ def _search() -> tuple[SwarmEnv, EnvParams]:
     return env, env.default_params(wind_max=4.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.1, randomization=1.0)
 
 
+def _patrol() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Patrol(4), 4)
+    return env, env.default_params(wind_max=4.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.1, randomization=1.0)
+
+
+def _escort() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Escort(4, n_threats=1, n_ieds=0), 4)
+    return env, env.default_params(wind_max=4.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.1, randomization=1.0)
+
+
+def _contest(n: int, bvr: bool) -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Contest(n, n, bvr=bvr), n, n_adversaries=n)
+    return env, env.default_params(wind_max=3.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.1, randomization=1.0)
+
+
+def _selfplay() -> tuple[SwarmEnv, EnvParams]:
+    return _contest(8, bvr=False)
+
+
+def _bvr() -> tuple[SwarmEnv, EnvParams]:
+    return _contest(16, bvr=True)
+
+
+def _intercept() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Intercept(4, 2), 4, n_adversaries=2)
+    return env, env.default_params(wind_max=4.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.1, randomization=1.0)
+
+
+def _payload() -> tuple[SwarmEnv, EnvParams]:
+    env = SwarmEnv(Payload(8, 4), 8, n_adversaries=4)
+    return env, env.default_params(wind_max=4.0, gust_std=0.5, sensors=perfect_sensors(**FIELD_SENSORS), comms_dropout=0.1, randomization=1.0)
+
+
 REGISTRY: dict[str, Callable[[], tuple[SwarmEnv, EnvParams]]] = {
     "hover-v0": _hover,
     "waypoint-v0": _waypoint,
     "formation-v0": _formation,
     "search-v0": _search,
+    "patrol-v0": _patrol,
+    "escort-v0": _escort,
+    "selfplay-v0": _selfplay,
+    "bvr-v0": _bvr,
+    "intercept-v0": _intercept,
+    "payload-v0": _payload,
 }
 
 

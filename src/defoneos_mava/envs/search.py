@@ -73,6 +73,7 @@ class Search:
     lanes: int = 2  # lawnmower lanes per drone strip
     name: str = "search"
     layout: str = "obs_v1"
+    hard_stop_signals: tuple[str, ...] = ()
 
     def default_params(self) -> SearchParams:
         f = jnp.float32

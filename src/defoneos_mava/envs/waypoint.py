@@ -54,6 +54,7 @@ class Waypoint:
     n_waypoints: int = 4
     name: str = "waypoint"
     layout: str = "obs_v1"
+    hard_stop_signals: tuple[str, ...] = ()
 
     def default_params(self) -> WaypointParams:
         f = jnp.float32

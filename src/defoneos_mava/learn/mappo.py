@@ -181,13 +181,20 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
     def denormalise(vn: ValueNorm, v: jax.Array) -> jax.Array:
         return v * jnp.sqrt(vn.var + 1e-8) + vn.mean if c.value_norm else v
 
+    # A family whose red side sees a mirrored world (contest) says how to turn red's view into
+    # the one blue would have and the actions back, so a blue snapshot can fly red. The snapshot
+    # then plays as it learned, as team 0; the team flag tells sides apart only for a family
+    # that gives red an unmirrored view.
+    mirror_view = getattr(env.task, "mirror_view", lambda v: v)
+    mirror_actions = getattr(env.task, "mirror_actions", lambda a: a)
+
     def red_actions(opponents: Any, view: jax.Array, key: jax.Array) -> jax.Array:
         """(W, M, 4): snapshot p flies the red team of world group p."""
-        x = actor_inputs(view, 1).reshape(pool, c.num_worlds // pool, m, actor_size)
+        x = actor_inputs(mirror_view(view), 0 if hasattr(env.task, "mirror_view") else 1).reshape(pool, c.num_worlds // pool, m, actor_size)
         mean = jax.vmap(nets.actor_mean)(opponents, x)
         std = jnp.exp(jnp.clip(opponents["log_std"], dist.LOG_STD_MIN, dist.LOG_STD_MAX))[:, None, None, :]
         u = mean + std * jax.random.normal(key, mean.shape)
-        return jnp.tanh(u).reshape(c.num_worlds, m, nets.ACTION_DIM)
+        return mirror_actions(jnp.tanh(u).reshape(c.num_worlds, m, nets.ACTION_DIM))
 
     # -- init --------------------------------------------------------------------------------
 
