@@ -132,6 +132,16 @@ def test_observation_docs_are_generated_from_the_slot_table():
     assert (ROOT / "docs" / "observations.md").read_text() == obs.markdown_table()
 
 
+def test_task_docs_are_generated_from_the_registry_and_the_families():
+    from defoneos_mava.envs.docs import tasks_markdown
+
+    text = tasks_markdown()
+    assert (ROOT / "docs" / "tasks.md").read_text() == text, "run python -m defoneos_mava.envs.docs"
+    for env_id in REGISTRY:
+        assert f"`{env_id}`" in text
+    assert text.count("Success predicate") >= 9  # every family states its predicate
+
+
 ENV_SCRIPT = r"""
 import hashlib, sys
 import jax, jax.numpy as jnp, numpy as np

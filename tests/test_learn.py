@@ -145,3 +145,35 @@ def test_four_host_devices_match_one_device():
     out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "maxdiff" in out.stdout
+
+
+def test_ippo_critic_sees_only_the_agents_own_observation():
+    env, params = make("formation-v0")
+    ippo = make_learner(TINY.model_copy(update={"algorithm": "ippo"}), env, params)
+    assert ippo.critic_input_size == nets.ID_FEATURES + env.obs_size
+    assert make_learner(TINY, env, params).critic_input_size == nets.ID_FEATURES + env.global_size
+    state, metrics = ippo.update_chunk(ippo.init(jax.random.PRNGKey(0)))
+    assert bool(metrics["finite"])
+
+
+def test_selfplay_chunk_counts_each_snapshots_games():
+    from defoneos_mava.learn.selfplay import SnapshotPool
+    from defoneos_mava.struct import replace
+
+    env, params = make("selfplay-v0")
+    params = replace(params, episode_ticks=jnp.int32(30))
+    config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "rollout_len": 32, "updates_per_chunk": 1})
+    learner = make_learner(config, env, params)
+    state = learner.init(jax.random.PRNGKey(0))
+    pool = SnapshotPool.empty()
+    pool.add(state.actor, "start")
+    pool.add(jax.tree_util.tree_map(lambda a: a + 0.01, state.actor), "later")
+    slots = pool.draw(2, (0, 5, 1))
+    assert slots[0] == 1 and slots == pool.draw(2, (0, 5, 1))  # the latest first; the draw is seeded
+    state = replace(state, opponents=pool.stacked(slots))
+    state, m = learner.update_chunk(state)
+    outcomes = np.asarray(m["outcomes"])
+    assert outcomes.shape == (2, 3) and outcomes.sum() == float(m["episodes"]) > 0
+    before = pool.ratings["learner"]
+    pool.score(slots, np.array([[4, 0, 0], [4, 0, 0]]))  # the learner won everything
+    assert pool.ratings["learner"] > before and pool.record["later"][0] == 4 * slots.count(1)

@@ -14,7 +14,7 @@ from defoneos_mava.envs.core import SwarmEnv
 from defoneos_mava.envs.escort import Escort
 from defoneos_mava.envs.patrol import along_polyline
 from defoneos_mava.envs.registry import FIELD_SENSORS, make
-from defoneos_mava.envs.rollout import run_episode, run_episodes, scripted, uniform_random
+from defoneos_mava.envs.rollout import run_episode, run_episodes, scripted
 from defoneos_mava.sim.environment import perfect_sensors
 from defoneos_mava.struct import replace
 
@@ -26,15 +26,7 @@ def hover_in_place(env: SwarmEnv):
     return lambda state, key: jnp.zeros((env.n_agents, 4))
 
 
-@pytest.mark.parametrize("env_id", IDS)
-def test_scripted_baseline_succeeds_and_random_does_not(env_id):
-    env, params = make(env_id)
-    good = run_episodes(env, params, scripted(env), jax.random.PRNGKey(1), EPISODES)
-    bad = run_episodes(env, params, uniform_random(env), jax.random.PRNGKey(2), EPISODES)
-    good_rate, bad_rate = float(good.success.mean()), float(bad.success.mean())
-    assert good_rate >= 0.9, (env_id, good_rate)
-    assert bad_rate <= 0.1, (env_id, bad_rate)
-    assert bool(jnp.all(good.done | good.truncated)) and bool(jnp.all(bad.done | bad.truncated))
+# The 200-episode scripted/random test for both ids is tests/test_envs.py's, over the registry.
 
 
 @pytest.mark.parametrize("env_id", IDS)

@@ -47,9 +47,23 @@ def env_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def train_table(result: dict) -> str:
+    first = result["rows"][0]
+    lines = _heading(result, f"train: {result['machine']}", f"MAPPO, rollout {first['rollout_len']}, {first['epochs']} epochs x {first['minibatches']} minibatches per update.") + [
+        "| env id | agents | adversaries | worlds | agent-steps/s | drone-ticks/s | compile s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['env_id']} | {r['agents']} | {r['adversaries']} | {r['worlds']:,} | {r['agent_steps_per_s']:.3g} | {r['drone_ticks_per_s']:.3g} | {r['compile_s']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def render(bench_dir: Path) -> str:
     parts = [physics_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("physics-*.json"))]
     parts += [env_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("env-*.json"))]
+    parts += [train_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("train-*.json"))]
     return "\n\n".join(parts)
 
 

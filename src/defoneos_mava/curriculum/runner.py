@@ -35,7 +35,7 @@ from ..envs.core import TICK_S
 from ..errors import UserError
 from ..learn import checkpoint as ckpt
 from ..learn import networks as nets
-from ..learn.mappo import Learner, LearnerState, PPOConfig, ValueNorm, make_evaluator, make_learner
+from ..learn.mappo import Learner, LearnerState, PPOConfig, make_evaluator, make_learner
 from ..learn.selfplay import SnapshotPool
 from ..struct import replace
 from .gate import GateResult, judge

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from ..sim import airframe as afm
 from ..sim import simulator as sim
 from ..sim.controller import VELOCITY_BOUNDS
-from ..sim.environment import EnvironmentParams, Measurement, SensorParams, calm_environment, perfect_sensors, sense
+from ..sim.environment import Measurement, SensorParams, calm_environment, perfect_sensors, sense
 from ..sim.state import DroneState
 from ..struct import pytree_dataclass, replace
 from . import observations as obs
