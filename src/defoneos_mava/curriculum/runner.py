@@ -203,11 +203,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
                 _selfplay_bookkeeping(ctx, index, prog, pool, metrics, state, config)
                 state = replace(state, opponents=pool.stacked(prog.opponents))
             bar.update(task, completed=min(prog.episodes, prog.budget), updates=int(state.updates), rate=f"{learner.agent_steps_per_chunk() / seconds:.3g}", success=f"{success:.2f}")
-            # The gate is tried when the training success rate (stochastic policy) over at least
-            # one round of episodes since the last attempt reaches the threshold, so evaluation
-            # stays a small share of the time and is not retried on every lucky chunk.
-            window = prog.window_episodes >= config.num_worlds
-            if window and prog.window_successes >= stage.success_threshold * prog.window_episodes:
+            if _gate_due(prog, stage, config):
                 gate = _attempt_gate(ctx, stage, prog, evaluate, state, stage_key, agents)
                 if gate.passed:
                     break
@@ -227,6 +223,18 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
 
 
 # -- pieces of the stage loop -------------------------------------------------------------------
+
+
+# The deterministic policy the gate flies usually does better than the stochastic one that
+# trains, so the gate is tried once the training success rate reaches half the threshold, over
+# at least one round of episodes (one per world) since the last attempt; each failed attempt
+# doubles the round (up to 8), so evaluation stays a small share of the time.
+GATE_TRIGGER = 0.5
+
+
+def _gate_due(prog: StageProgress, stage: Stage, config: PPOConfig) -> bool:
+    window = config.num_worlds * 2 ** min(prog.attempts, 3)
+    return prog.window_episodes >= window and prog.window_successes >= GATE_TRIGGER * stage.success_threshold * prog.window_episodes
 
 
 def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, state: LearnerState, stage_key: jax.Array, agents: int) -> GateResult:
