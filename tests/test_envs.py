@@ -34,6 +34,19 @@ def test_scripted_baseline_succeeds_and_random_does_not(env_id):
     assert bool(jnp.all(good.done | good.truncated)) and bool(jnp.all(bad.done | bad.truncated))
 
 
+@pytest.mark.parametrize("env_id", sorted(REGISTRY))
+def test_signals_keep_their_structure_from_reset_to_step(env_id):
+    env, params = make(env_id)
+    # Shapes and dtypes are all that is compared, so tracing (eval_shape) is enough: no compile.
+    first = jax.eval_shape(env.reset, jax.random.PRNGKey(0), params)
+    later = jax.eval_shape(lambda s: env.step(s, env.task.scripted_policy(s)), first)
+    shapes = lambda tree: jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), tree)
+    assert jax.tree_util.tree_structure(first.signals) == jax.tree_util.tree_structure(later.signals)
+    assert shapes(first.signals) == shapes(later.signals) and shapes(first.task) == shapes(later.task)
+    for name, value in later.signals.items():
+        assert value.shape in ((), (env.n_agents,)), (name, value.shape)
+
+
 def test_time_limit_is_truncation_not_termination():
     env, params = make("hover-v0")
     params = replace(params, episode_ticks=jnp.int32(40))

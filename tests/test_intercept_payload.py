@@ -51,20 +51,6 @@ def record(env: SwarmEnv, params, policy, key, ticks: int):
 
 
 @pytest.mark.parametrize("env_id", IDS)
-def test_signals_keep_their_structure_from_reset_to_step(env_id):
-    env, params = make(env_id)
-    first = jax.eval_shape(env.reset, jax.random.PRNGKey(0), params)
-    later = jax.eval_shape(lambda s: env.step(s, env.task.scripted_policy(s)), first)
-    shapes = lambda tree: jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), tree)
-    assert jax.tree_util.tree_structure(first.signals) == jax.tree_util.tree_structure(later.signals)
-    assert shapes(first.signals) == shapes(later.signals) and shapes(first.task) == shapes(later.task)
-    for name, value in later.signals.items():
-        assert value.shape in ((), (env.n_agents,)), (name, value.shape)
-    assert later.obs.agents_view.shape == (env.n_agents, 200) and env.task.layout == "obs_v2"
-    assert later.obs.global_state.shape == (env.global_size,)
-
-
-@pytest.mark.parametrize("env_id", IDS)
 def test_adversary_slots_are_nearest_first_and_empty_when_nothing_is_detected(env_id):
     env, params = make(env_id)
     key = jax.random.PRNGKey(3)

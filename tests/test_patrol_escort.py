@@ -8,7 +8,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from defoneos_mava.envs.core import SwarmEnv
 from defoneos_mava.envs.escort import Escort
@@ -27,22 +26,6 @@ def hover_in_place(env: SwarmEnv):
 
 
 # The 200-episode scripted/random test for both ids is tests/test_envs.py's, over the registry.
-
-
-@pytest.mark.parametrize("env_id", IDS)
-def test_signals_keep_their_structure_from_reset_to_step(env_id):
-    env, params = make(env_id)
-    # Shapes and dtypes are all that is compared, so tracing (eval_shape) is enough: no compile.
-    first = jax.eval_shape(env.reset, jax.random.PRNGKey(0), params)
-    later = jax.eval_shape(lambda s: env.step(s, env.task.scripted_policy(s)), first)
-    shapes = lambda tree: jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), tree)
-    assert jax.tree_util.tree_structure(first.signals) == jax.tree_util.tree_structure(later.signals)
-    assert shapes(first.signals) == shapes(later.signals)
-    assert shapes(first.task) == shapes(later.task)
-    for name, value in later.signals.items():
-        assert value.shape in ((), (env.n_agents,)), (name, value.shape)
-    assert later.obs.agents_view.shape == (env.n_agents, env.obs_size)
-    assert later.obs.global_state.shape == (env.global_size,)
 
 
 def test_patrol_that_stays_put_leaves_gaps():

@@ -45,7 +45,7 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--output", type=Path, default=Path("benchmarks"))
     ev.add_argument("--machine", default=None)
     tr = sub.add_parser("train", help="MAPPO updates end to end: agent-steps/s for registered ids")
-    tr.add_argument("--ids", default="formation-v0", help="comma list of registered ids")
+    tr.add_argument("--ids", default="formation-v0", help="comma list of registered ids (empty: all)")
     tr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
     tr.add_argument("--rollout-len", type=int, default=64)
     tr.add_argument("--minibatches", type=int, default=4)
@@ -124,55 +124,52 @@ def write_result(output: Path, name: str, result: dict) -> Path:
 
 
 def run_env(args: argparse.Namespace) -> dict:
-    from ..envs.registry import REGISTRY
     from . import env as env_bench
-    from .common import environment_record, git_commit, machine_name
 
-    ids = [i for i in (args.ids.split(",") if args.ids else sorted(REGISTRY)) if i]
-    unknown = [i for i in ids if i not in REGISTRY]
-    if unknown:
-        raise UserError(f"unknown env id(s) {unknown}", field="--ids", fix=f"use some of {sorted(REGISTRY)}")
     rows = []
-    for env_id in ids:
+    for env_id in _registered_ids(args.ids):
         row = env_bench.measure(env_id, args.worlds, args.ticks, args.repeats)
         rows.append(row)
         print(f"{env_id:14s} agents={row['agents']:2d} worlds={row['worlds']:7d}  {row['agent_steps_per_s']:.3e} agent-steps/s (compile {row['compile_s']:.1f} s)", flush=True)
-    result = {
-        "benchmark": "env",
-        "unit": "agent-steps/s (one agent, one 50 ms step: physics, sensing, comms, task, reward, observation, auto-reset)",
-        "machine": args.machine or machine_name(),
-        "commit": git_commit(Path.cwd()),
-        "environment": environment_record(),
-        "rows": rows,
-    }
-    write_result(args.output, "env", result)
-    return result
+    unit = "agent-steps/s (one agent, one 50 ms step: physics, sensing, comms, task, reward, observation, auto-reset)"
+    return _write_rows(args, "env", unit, rows)
 
 
 def run_train(args: argparse.Namespace) -> dict:
-    from ..envs.registry import REGISTRY
     from . import train as train_bench
-    from .common import environment_record, git_commit, machine_name
 
-    ids = [i for i in args.ids.split(",") if i]
-    unknown = [i for i in ids if i not in REGISTRY]
-    if unknown:
-        raise UserError(f"unknown env id(s) {unknown}", field="--ids", fix=f"use some of {sorted(REGISTRY)}")
     rows = []
-    for env_id in ids:
+    for env_id in _registered_ids(args.ids):
         for worlds in args.worlds:
             row = train_bench.measure(env_id, worlds, args.rollout_len, args.minibatches, args.repeats)
             rows.append(row)
             print(f"{env_id:14s} agents={row['agents']:2d} worlds={worlds:6d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
+    return _write_rows(args, "train", "agent-steps/s of MAPPO training (rollout with the policy, GAE, 4 epochs of minibatch updates)", rows)
+
+
+def _registered_ids(text: str | None) -> list[str]:
+    """The ids named on the command line (all registered ids when none), checked."""
+    from ..envs.registry import REGISTRY
+
+    ids = [i for i in (text.split(",") if text else sorted(REGISTRY)) if i]
+    unknown = [i for i in ids if i not in REGISTRY]
+    if unknown:
+        raise UserError(f"unknown env id(s) {unknown}", field="--ids", fix=f"use some of {sorted(REGISTRY)}")
+    return ids
+
+
+def _write_rows(args: argparse.Namespace, name: str, unit: str, rows: list[dict]) -> dict:
+    from .common import environment_record, git_commit, machine_name
+
     result = {
-        "benchmark": "train",
-        "unit": "agent-steps/s of MAPPO training (rollout with the policy, GAE, 4 epochs of minibatch updates)",
+        "benchmark": name,
+        "unit": unit,
         "machine": args.machine or machine_name(),
         "commit": git_commit(Path.cwd()),
         "environment": environment_record(),
         "rows": rows,
     }
-    write_result(args.output, "train", result)
+    write_result(args.output, name, result)
     return result
 
 
