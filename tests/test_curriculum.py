@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from defoneos_mava.curriculum.gate import Z_ONE_SIDED_95, judge, wilson_bounds
+from defoneos_mava.curriculum.runner import stage_file_template
 from defoneos_mava.curriculum.schema import load_curriculum
 from defoneos_mava.errors import UserError
 from defoneos_mava.learn import checkpoint as ckpt
@@ -177,23 +178,14 @@ def test_sigkilled_run_resumes_to_bit_identical_parameters(tmp_path):
     chunk_at_kill = ckpt.read_document(latest)["progress"]["chunk"]
     resumed = train(cur, run, "--resume", "--checkpoint-every", "1")
     assert resumed.returncode == 3, resumed.stderr
-    a = ckpt.load(tmp_path / "whole" / "stages" / "s1.npz", _stage_template(tmp_path / "whole" / "stages" / "s1.npz"))[0]
-    b = ckpt.load(run / "stages" / "s1.npz", _stage_template(run / "stages" / "s1.npz"))[0]
+    a = ckpt.load(tmp_path / "whole" / "stages" / "s1.npz", stage_file_template(tmp_path / "whole" / "stages" / "s1.npz"))[0]
+    b = ckpt.load(run / "stages" / "s1.npz", stage_file_template(run / "stages" / "s1.npz"))[0]
     assert ckpt.tree_digest(a) == ckpt.tree_digest(b), f"killed after chunk {chunk_at_kill}"
     # Every chunk logged exactly once despite the kill.
     import json
 
     chunks = [json.loads(l)["chunk"] for l in (run / "metrics.jsonl").read_text().splitlines() if '"kind": "chunk"' in l]
     assert chunks == list(range(1, len(chunks) + 1))
-
-
-def _stage_template(path: Path) -> dict:
-    from defoneos_mava.curriculum.runner import _resized, _stage_file_shapes
-    from defoneos_mava.learn.mappo import ValueNorm
-
-    shapes = _stage_file_shapes(path)
-    z = np.float32(0)
-    return {"actor": _resized({}, shapes["actor"]), "critic": _resized({}, shapes["critic"]), "value_norm": ValueNorm(mean=z, var=z, count=z)}
 
 
 def test_s2_starts_above_a_fresh_policy_after_s1_transfer(tmp_path):

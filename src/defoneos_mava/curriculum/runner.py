@@ -35,7 +35,7 @@ from ..envs.core import TICK_S
 from ..errors import UserError
 from ..learn import checkpoint as ckpt
 from ..learn import networks as nets
-from ..learn.mappo import Learner, LearnerState, PPOConfig, make_evaluator, make_learner
+from ..learn.mappo import Learner, LearnerState, PPOConfig, ValueNorm, make_evaluator, make_learner
 from ..learn.selfplay import SnapshotPool
 from ..struct import replace
 from .gate import GateResult, judge
@@ -295,13 +295,7 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
             file=ctx.options.curriculum, field="init_from",
             fix=f"run {stage.init_from} first (add it to --stages), or name a run that finished it with --from-run",
         )
-    shapes = _stage_file_shapes(path)
-    template = {
-        "actor": _resized(state.actor, shapes["actor"]),
-        "critic": _resized(state.critic, shapes["critic"]),
-        "value_norm": state.value_norm,
-    }
-    prev, _ = ckpt.load(path, template)
+    prev, _ = ckpt.load(path, stage_file_template(path))
     actor = prev["actor"]
     old_in = nets.input_size(actor)
     if old_in > learner.actor_input_size:
@@ -321,23 +315,24 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
     return state, note
 
 
-def _stage_file_shapes(path: Path) -> dict:
-    """Leaf shapes of a stage file, by network, read from its manifest."""
-    out: dict[str, dict[str, list[int]]] = {"actor": {}, "critic": {}}
+def stage_file_template(path: Path) -> dict:
+    """A template shaped like a stage file's networks (their layer counts and sizes, read from
+    its manifest), for ``checkpoint.load``."""
+    shapes: dict[str, dict[str, list[int]]] = {"actor": {}, "critic": {}}
     for name, shape in ckpt.leaf_shapes(path).items():
-        for net in out:
+        for net in shapes:
             if name.startswith(f"['{net}']"):
-                out[net][name.removeprefix(f"['{net}']")] = shape
-    return out
+                shapes[net][name.removeprefix(f"['{net}']")] = shape
 
+    def network(leaves: dict[str, list[int]]) -> dict:
+        layers = sorted({int(k.split("][")[1]) for k in leaves if k.startswith("['layers']")})
+        out = {"layers": [{"w": np.zeros(leaves[f"['layers'][{i}]['w']"], np.float32), "b": np.zeros(leaves[f"['layers'][{i}]['b']"], np.float32)} for i in layers]}
+        if "['log_std']" in leaves:
+            out["log_std"] = np.zeros(leaves["['log_std']"], np.float32)
+        return out
 
-def _resized(params: dict, shapes: dict[str, list[int]]) -> dict:
-    """A template shaped like the saved network (its layer count and sizes), for loading it."""
-    layers = sorted({int(k.split("][")[1]) for k in shapes if k.startswith("['layers']")})
-    template = {"layers": [{"w": np.zeros(shapes[f"['layers'][{i}]['w']"], np.float32), "b": np.zeros(shapes[f"['layers'][{i}]['b']"], np.float32)} for i in layers]}
-    if "['log_std']" in shapes:
-        template["log_std"] = np.zeros(shapes["['log_std']"], np.float32)
-    return template
+    zero = np.float32(0.0)
+    return {"actor": network(shapes["actor"]), "critic": network(shapes["critic"]), "value_norm": ValueNorm(mean=zero, var=zero, count=zero)}
 
 
 def _learner_config(preset: str, stage: Stage, file: Path) -> PPOConfig:

@@ -117,9 +117,10 @@ class Task(Protocol):
     ``opponent_mission`` and ``opponent_adversaries`` (the same two blocks from red's side), which
     makes the env fill ``EnvState.opponent_obs``; ``mirror_view``/``mirror_actions`` (turning
     red's view into the one blue would have, and actions back, so a blue snapshot can fly red);
-    and ``outcome(params, task) -> () int`` (1 blue win, 0 draw, -1 loss) for the Elo records. A family whose radios or GPS can be jammed
-    defines ``interference(params, task, drones, meas, key) -> (meas, radio_ok (N,))``; one
-    that carries a payload fills slots 100-119 with ``payload(params, task, drones) -> (N, 20)``.
+    and ``outcome(params, task) -> () int`` (1 blue win, 0 draw, -1 loss) for the Elo records.
+    A family whose radios or GPS can be jammed defines
+    ``interference(params, task, drones, meas, key) -> (meas, radio_ok (N,))``; one that carries
+    a payload fills slots 100-119 with ``payload(params, task, drones) -> (N, 20)``.
     """
 
     name: str

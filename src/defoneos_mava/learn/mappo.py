@@ -192,9 +192,8 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
         """(W, M, 4): snapshot p flies the red team of world group p."""
         x = actor_inputs(mirror_view(view), 0 if hasattr(env.task, "mirror_view") else 1).reshape(pool, c.num_worlds // pool, m, actor_size)
         mean = jax.vmap(nets.actor_mean)(opponents, x)
-        std = jnp.exp(jnp.clip(opponents["log_std"], dist.LOG_STD_MIN, dist.LOG_STD_MAX))[:, None, None, :]
-        u = mean + std * jax.random.normal(key, mean.shape)
-        return mirror_actions(jnp.tanh(u).reshape(c.num_worlds, m, nets.ACTION_DIM))
+        _, action, _ = dist.sample(key, mean, opponents["log_std"][:, None, None, :])
+        return mirror_actions(action.reshape(c.num_worlds, m, nets.ACTION_DIM))
 
     # -- init --------------------------------------------------------------------------------
 
