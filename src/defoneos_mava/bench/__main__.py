@@ -39,7 +39,8 @@ def parser() -> argparse.ArgumentParser:
     ph.add_argument("--machine", default=None, help="name in the output file (default: detected)")
     ev = sub.add_parser("env", help="env steps: agent-steps/s for each registered id")
     ev.add_argument("--ids", default=None, help="comma list of registered ids (default: all)")
-    ev.add_argument("--worlds", type=int, default=1024)
+    ev.add_argument("--worlds", type=_ints, default=[1024], help="comma list of world counts")
+    ev.add_argument("--total", type=_ints, default=None, help="comma list of drones in flight, red included (worlds = total / drones per world); overrides --worlds")
     ev.add_argument("--ticks", type=int, default=50)
     ev.add_argument("--repeats", type=int, default=3)
     ev.add_argument("--output", type=Path, default=Path("benchmarks"))
@@ -127,24 +128,28 @@ def run_env(args: argparse.Namespace) -> dict:
     from . import env as env_bench
 
     rows = []
-    for env_id in _registered_ids(args.ids):
-        row = env_bench.measure(env_id, args.worlds, args.ticks, args.repeats)
-        rows.append(row)
-        print(f"{env_id:14s} agents={row['agents']:2d} worlds={row['worlds']:7d}  {row['agent_steps_per_s']:.3e} agent-steps/s (compile {row['compile_s']:.1f} s)", flush=True)
     unit = "agent-steps/s (one agent, one 50 ms step: physics, sensing, comms, task, reward, observation, auto-reset)"
+    for env_id in _registered_ids(args.ids):
+        for worlds in env_bench.world_counts(env_id, args.worlds, args.total):
+            row = env_bench.measure(env_id, worlds, args.ticks, args.repeats)
+            rows.append(row)
+            print(f"{env_id:14s} agents={row['agents']:2d} worlds={row['worlds']:7d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
+            _write_rows(args, "env", unit, rows)  # after every row, so a run cut off at its limit keeps what it measured
     return _write_rows(args, "env", unit, rows)
 
 
 def run_train(args: argparse.Namespace) -> dict:
     from . import train as train_bench
 
+    unit = "agent-steps/s of MAPPO training (rollout with the policy, GAE, 4 epochs of minibatch updates)"
     rows = []
     for env_id in _registered_ids(args.ids):
         for worlds in args.worlds:
             row = train_bench.measure(env_id, worlds, args.rollout_len, args.minibatches, args.repeats)
             rows.append(row)
             print(f"{env_id:14s} agents={row['agents']:2d} worlds={worlds:6d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
-    return _write_rows(args, "train", "agent-steps/s of MAPPO training (rollout with the policy, GAE, 4 epochs of minibatch updates)", rows)
+            _write_rows(args, "train", unit, rows)  # after every row, as above
+    return _write_rows(args, "train", unit, rows)
 
 
 def _registered_ids(text: str | None) -> list[str]:

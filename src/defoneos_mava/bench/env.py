@@ -13,6 +13,14 @@ from ..envs.core import AutoReset
 from ..envs.registry import make
 
 
+def world_counts(env_id: str, worlds: list[int], total: list[int] | None) -> list[int]:
+    """World counts to time: as given, or enough worlds to keep `total` drones in flight."""
+    if total is None:
+        return worlds
+    env, _ = make(env_id)
+    return [max(1, t // env.n_drones) for t in total]
+
+
 def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any]:
     from .common import peak_memory_bytes, time_call
 
@@ -45,6 +53,8 @@ def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any
         "median_s": median,
         "times_s": times,
         "agent_steps_per_s": worlds * env.n_agents * ticks / median,
+        "drones": env.n_drones,
+        "drone_ticks_per_s": worlds * env.n_drones * ticks / median,  # red drones fly in the same physics
         "episodes_finished": int(finished.sum()),
         "finite": bool(jnp.all(jnp.isfinite(final.obs.agents_view))),
         "process_peak_memory_bytes": peak_memory_bytes(),
