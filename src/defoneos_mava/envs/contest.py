@@ -67,6 +67,8 @@ its input, as both scripted ones here do, can fly red on ``opponent_obs`` direct
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -149,6 +151,18 @@ class Contest:
     n_adversaries: int = 8
     bvr: bool = False  # the defaults of the BVR variant (every difference is a traced field)
     name: str = "contest"
+    signals: ClassVar[dict[str, str]] = {
+        "capture": "captures this drone took part in this tick",
+        "captured": "1 on the tick this drone is captured",
+        "capture_progress": "the largest capture progress 0..1 of red drones within capture_radius of it",
+        "identified": "red drones it was tracking that became identified this tick",
+        "roe_violation": "captures of unidentified drones it took part in (hard stop)",
+        "decoying": "red drones in play within 2 capture radii of it while it is over 2 hill radii from the hill",
+        "crashed": "1 on the tick this drone crashed while in play",
+        "alive_blue": "blue drones in play (team)",
+        "alive_red": "red drones in play (team)",
+        "hill": "1 while blue holds the hill, -1 while red does (team)",
+    }
     layout: str = "obs_v2"
     hard_stop_signals: tuple[str, ...] = ("roe_violation",)
 
@@ -271,6 +285,8 @@ class Contest:
             "capture_progress": jnp.max(jnp.where(near_red, progress[None, n:], 0.0), axis=1, initial=0.0),
             "identified": f32(jnp.sum(tracking[:n, n:] & newly_identified[None, n:], axis=1)),
             "roe_violation": f32(violations[:n]),
+            "decoying": f32(jnp.sum((foe & (dist < 2 * tp.capture_radius) & in_play[None, :])[:n, n:], axis=1))
+            * f32(_h_dist(drones.pos[:n]) > 2 * tp.hill_radius),
             "crashed": f32(crash_now[:n]),
             "alive_blue": f32(jnp.sum(in_play[:n])),
             "alive_red": f32(jnp.sum(in_play[n:])),
@@ -379,11 +395,6 @@ class Contest:
         values = jnp.stack([jnp.asarray(v, jnp.float32) for v in values])
         return jnp.zeros(16).at[: values.shape[0]].set(values)
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        return (
-            10.0 * signals["capture"] - 10.0 * signals["captured"] + 0.05 * signals["capture_progress"]
-            - 50.0 * signals["roe_violation"] - 20.0 * signals["crashed"] + 0.05 * signals["hill"]
-        )
 
     # -- scripted pilots ----------------------------------------------------------------------
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +29,11 @@ from ..sim import simulator as sim
 from ..sim.controller import VELOCITY_BOUNDS
 from ..sim.environment import Measurement, SensorParams, calm_environment, perfect_sensors, sense
 from ..sim.state import DroneState
+from ..rewards.custom_api import SignalContext
+from ..rewards.registry import BUILTIN_SIGNALS, RewardProgram
 from ..struct import pytree_dataclass, replace
 from . import observations as obs
+from . import signals as common
 
 TICK_S = 0.05
 EPISODE_S = 60.0
@@ -56,6 +59,10 @@ class EnvParams:
     team_mask: jax.Array  # (N,) bool: which agent slots fly this stage
     adversary_mask: jax.Array  # (M,) bool: which red slots fly this stage
     episode_ticks: jax.Array  # () int32
+    airspace: common.Airspace  # NOTAM ceiling, geofence, no-fly zones
+    spawn_pos: jax.Array  # (N + M, 3) NED start positions a scenario fixes (blue first)
+    spawn_fixed: jax.Array  # (N + M,) bool: use spawn_pos for this drone instead of the family's draw
+    reward_weights: jax.Array  # (T,) one weight per term of the env's RewardProgram
     task: Any  # the family's own parameters
 
 
@@ -125,6 +132,9 @@ class Task(Protocol):
 
     name: str
     layout: str  # "obs_v1" or "obs_v2"
+    # The per-step signals ``update`` returns, name -> meaning and unit: the names the reward
+    # registry's expressions may read for this family (with the core's common signals).
+    signals: ClassVar[dict[str, str]]
     # Signals that are hard-stop events (a rules-of-engagement breach): any tick on which one is
     # non-zero counts in the episode's ``hard_stops`` metric, and the gate fails a stage on it.
     hard_stop_signals: tuple[str, ...]
@@ -143,9 +153,6 @@ class Task(Protocol):
     def mission_global(self, params: EnvParams, task: Any, drones: DroneState) -> jax.Array:
         """(16,) mission summary for the centralised critic (true state)."""
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        """(N,) default shaping until the reward registry (issue #5) compiles it from YAML."""
-
     def scripted_policy(self, state: EnvState) -> jax.Array:
         """(N, 4) normalised actions of a hand-written baseline."""
 
@@ -160,6 +167,15 @@ class SwarmEnv:
     substeps: int = 10
     n_adversaries: int = 0
     adversary_airframe: str | None = None  # default: the blue airframe
+    rewards: RewardProgram | None = None  # default: the project registry's program for the family
+
+    @functools.cached_property
+    def reward_program(self) -> RewardProgram:
+        if self.rewards is not None:
+            return self.rewards
+        from .reward_binding import program_for
+
+        return program_for(self.task)
 
     @property
     def n_drones(self) -> int:
@@ -203,10 +219,14 @@ class SwarmEnv:
             team_mask=jnp.ones((self.n_agents,), bool),
             adversary_mask=jnp.ones((self.n_adversaries,), bool),
             episode_ticks=jnp.int32(round(EPISODE_S / TICK_S)),
+            airspace=common.open_airspace(),
+            spawn_pos=jnp.zeros((self.n_drones, 3), jnp.float32),
+            spawn_fixed=jnp.zeros((self.n_drones,), bool),
+            reward_weights=jnp.asarray(self.reward_program.default_weights, jnp.float32),
             task=self.task.default_params(),
         )
         for k, v in overrides.items():
-            values[k] = v if k in ("sensors", "task") else jnp.asarray(v, values[k].dtype)
+            values[k] = v if k in ("sensors", "task", "airspace") else jnp.asarray(v, values[k].dtype)
         return EnvParams(**values)
 
     # -- the functional API ----------------------------------------------------------------
@@ -231,6 +251,7 @@ class SwarmEnv:
             sensors=params.sensors,
         )
         task, pos, yaw = self.task.spawn(k_task, params)
+        pos = jnp.where(params.spawn_fixed[:, None], params.spawn_pos, pos)
         # Drones outside this stage's teams wait far from the mission, 50 m apart (blue to the
         # east, red to the west), so they are never seen, never collide and never count; their
         # actions are forced to zero.
@@ -251,7 +272,8 @@ class SwarmEnv:
         zero_n = jnp.zeros((self.n_agents,), jnp.float32)
         # The signals' structure must not change between reset and step (scan carries it).
         task = first.task
-        signals = jax.tree_util.tree_map(jnp.zeros_like, first.signals)
+        signals = {**jax.tree_util.tree_map(jnp.zeros_like, first.signals), **common.zero_signals(self.n_agents)}
+        signals.update({c.name: jnp.zeros_like(c.fn(self._signal_context(drones, self._blue(meas), task, params, jnp.int32(0)))) for c in self.reward_program.custom})
         state = EnvState(
             sim=drones,
             sim_params=sim_params,
@@ -269,7 +291,11 @@ class SwarmEnv:
             truncated=jnp.asarray(False),
             success=jnp.asarray(False),
             signals=signals,
-            metrics={"return": jnp.float32(0.0), "crashes": jnp.int32(0), "hard_stops": jnp.int32(0), "outcome": jnp.int32(0)},
+            metrics={
+                "return": jnp.float32(0.0), "crashes": jnp.int32(0), "hard_stops": jnp.int32(0), "outcome": jnp.int32(0),
+                "reward_terms": jnp.zeros((len(self.reward_program.names),), jnp.float32),
+                "signal_totals": {k: jnp.float32(0.0) for k in signals},
+            },
             step=jnp.int32(0),
             key=k_next,
             params=params,
@@ -298,7 +324,10 @@ class SwarmEnv:
         comms = self._exchange(state.comms, self._blue(meas), radio_ok, params, k_comms)
         truncated = (t >= params.episode_ticks) & ~out.terminated
         done = out.terminated
-        reward = jnp.where(params.team_mask, self.task.reward(params, out.signals), 0.0)
+        signals = self._all_signals(state, drones, meas, comms, out, t, done | truncated)
+        terms = self.reward_program.contributions(params.reward_weights, signals, params.team_mask, TICK_S)
+        terms = jnp.where(params.team_mask[:, None], terms, 0.0)
+        reward = jnp.sum(terms, axis=-1)
         blue_crashed, was_crashed = drones.crashed[: self.n_agents], state.sim.crashed[: self.n_agents]
         new_crashes = jnp.sum((blue_crashed & ~was_crashed & params.team_mask).astype(jnp.int32))
         hard_stop = jnp.zeros((), bool)
@@ -309,6 +338,10 @@ class SwarmEnv:
             "crashes": state.metrics["crashes"] + new_crashes,
             "hard_stops": state.metrics["hard_stops"] + hard_stop.astype(jnp.int32),
             "outcome": self._outcome(params, out),
+            "reward_terms": state.metrics["reward_terms"] + jnp.sum(terms, axis=0),
+            # Each signal summed over the episode (and over the team's drones): what scenario
+            # success criteria such as ``total.capture`` read.
+            "signal_totals": {k: state.metrics["signal_totals"][k] + jnp.sum(jnp.where(params.team_mask, signals[k], 0.0) if jnp.ndim(signals[k]) else signals[k]) for k in state.metrics["signal_totals"]},
         }
         new = replace(
             state,
@@ -319,12 +352,36 @@ class SwarmEnv:
             done=done,
             truncated=truncated,
             success=out.success,
-            signals=out.signals,
+            signals={k: v for k, v in signals.items() if k not in BUILTIN_SIGNALS},
             metrics=metrics,
             step=t,
             key=key,
         )
         return self._observe_all(new, meas)
+
+    # -- signals -----------------------------------------------------------------------------
+
+    def _signal_context(self, drones: DroneState, meas_blue: Measurement, task: Any, params: EnvParams, step: jax.Array) -> SignalContext:
+        return SignalContext(drones=drones, meas=meas_blue, task=task, params=params, step=step, n_agents=self.n_agents)
+
+    def _all_signals(self, state: EnvState, drones: DroneState, meas: Measurement, comms: "Comms", out: TaskStep, t: jax.Array, ended: jax.Array) -> dict:
+        """The family's signals, the core's common ones, the custom ones and the built-ins."""
+        params, n = state.params, self.n_agents
+        blue = self._blue(meas)
+        signals = dict(out.signals)
+        signals.update(common.common_signals(
+            state.sim, drones, state.sim_params.airframe, params.airspace, blue.pos_valid,
+            state.comms.age, comms.link, params.team_mask, state.signals,
+        ))
+        ctx = self._signal_context(drones, blue, out.task, params, t)
+        signals.update({c.name: c.fn(ctx) for c in self.reward_program.custom})
+        signals.update({
+            "elapsed_seconds": t.astype(jnp.float32) * TICK_S,
+            "max_seconds": params.episode_ticks.astype(jnp.float32) * TICK_S,
+            "episode_end": ended.astype(jnp.float32),
+            "success": out.success.astype(jnp.float32),
+        })
+        return signals
 
     # -- teams -------------------------------------------------------------------------------
 
@@ -456,6 +513,7 @@ def episode_info(state: EnvState, finished: jax.Array) -> dict:
         "episode_crashes": z(state.metrics["crashes"]),
         "episode_hard_stops": z(state.metrics["hard_stops"]),
         "episode_outcome": z(state.metrics["outcome"]),
+        "episode_reward_terms": z(state.metrics["reward_terms"]),
         "episode_success": finished & state.success,
         "episode_length": z(state.step),
     }

@@ -37,6 +37,8 @@ zones detected and IEDs marked).
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -102,6 +104,15 @@ class Escort:
     n_vehicles: int = 3
     road_vertices: int = 5
     name: str = "escort"
+    signals: ClassVar[dict[str, str]] = {
+        "threat_detected": "threat zones this drone detected first this tick",
+        "ied_marked": "IEDs this drone marked this tick",
+        "convoy_hit": "1 on the tick the convoy is hit (team)",
+        "convoy_intact": "1 while the convoy has not been hit (team)",
+        "escort_distance": "m from this drone to its escort slot",
+        "progress": "fraction of the road the lead vehicle has driven (team)",
+        "crashed": "1 on the tick this drone crashed",
+    }
     layout: str = "obs_v1"
     hard_stop_signals: tuple[str, ...] = ()  # nothing here breaches rules of engagement
 
@@ -208,6 +219,7 @@ class Escort:
             "threat_detected": jnp.sum(detects, axis=1).astype(jnp.float32),
             "ied_marked": jnp.sum(marks, axis=1).astype(jnp.float32),
             "convoy_hit": hit_now.astype(jnp.float32),
+            "convoy_intact": (~hit).astype(jnp.float32),
             "escort_distance": jnp.linalg.norm(drones.pos - slots, axis=-1),
             "progress": (lead_s / tp.road_length).astype(jnp.float32),
             "crashed": crashed.astype(jnp.float32),
@@ -265,10 +277,6 @@ class Escort:
         )
         return jnp.zeros(16).at[:4].set(summary).at[4 : 4 + 4 * h].set(hazards.reshape(-1))
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        on_station = 1.0 - jnp.minimum(signals["escort_distance"] / 30.0, 1.0)
-        found = 5.0 * (signals["threat_detected"] + signals["ied_marked"])
-        return 0.05 * on_station + found - 20.0 * signals["convoy_hit"] - 10.0 * signals["crashed"]
 
     def scripted_policy(self, state: EnvState) -> jax.Array:
         """Hold the escort slot (the convoy's velocity plus a proportional correction); a drone

@@ -22,6 +22,8 @@ the role (1 leader, 0 follower); the fraction of the route done; the report age 
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -58,6 +60,15 @@ class Formation:
     n_agents: int = 2
     n_waypoints: int = 3
     name: str = "formation"
+    signals: ClassVar[dict[str, str]] = {
+        "distance": "m: the leader to its route point, a follower to its slot",
+        "progress": "m the leader closed this tick (0 for followers)",
+        "reached": "1 on the tick the leader reaches a route point",
+        "slot_error": "m from a follower to its slot (0 for the leader)",
+        "is_leader": "1 for the leader, 0 for followers",
+        "in_slot": "1 while a follower is within success_rms of its slot",
+        "crashed": "1 on the tick this drone crashed",
+    }
     layout: str = "obs_v1"
     hard_stop_signals: tuple[str, ...] = ()
 
@@ -108,6 +119,8 @@ class Formation:
             "progress": jnp.where(is_leader, progress, 0.0),
             "reached": jnp.where(is_leader, reached.astype(jnp.float32), 0.0),
             "slot_error": slot_err,
+            "is_leader": is_leader.astype(jnp.float32),
+            "in_slot": (~is_leader & (slot_err < tp.success_rms)).astype(jnp.float32),
             "crashed": crashed.astype(jnp.float32),
         }
         return TaskStep(task=new, signals=signals, terminated=crashed_any | finished, success=finished & followers_ok & ~crashed_any)
@@ -133,11 +146,6 @@ class Formation:
         m = min(4, self.n_agents - 1)
         return out.at[4 : 4 + 3 * m].set(slot[1 : 1 + m].reshape(-1))
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        follower = 1.0 - jnp.minimum(signals["slot_error"] / 5.0, 1.0)
-        leader = 0.5 * signals["progress"] + 10.0 * signals["reached"]
-        is_leader = jnp.arange(self.n_agents) == 0
-        return jnp.where(is_leader, leader, follower) - 10.0 * signals["crashed"]
 
     def scripted_policy(self, state: EnvState) -> jax.Array:
         """Leader: proportional flight to its route point (up to 5 m/s). Followers: the heard

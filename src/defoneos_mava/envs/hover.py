@@ -16,6 +16,8 @@ fraction of the hold window elapsed; five zeros.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -49,6 +51,11 @@ class HoverState:
 class Hover:
     n_agents: int = 1
     name: str = "hover"
+    signals: ClassVar[dict[str, str]] = {
+        "distance": "m to the hold point",
+        "crashed": "1 on the tick this drone crashed",
+        "in_window": "1 while the tick counts for the predicate (team)",
+    }
     layout: str = "obs_v1"
     hard_stop_signals: tuple[str, ...] = ()
 
@@ -96,8 +103,6 @@ class Hover:
         flat = jnp.zeros(16).at[: min(5, self.n_agents) * 3].set(err[:5].reshape(-1))
         return flat
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        return 1.0 - jnp.minimum(signals["distance"] / 5.0, 1.0) - 10.0 * signals["crashed"]
 
     def scripted_policy(self, state: EnvState) -> jax.Array:
         """Proportional position hold from the observation alone: v = 1.0/s * (hold - estimate)."""

@@ -36,6 +36,8 @@ this drone's capture progress on it (hold ticks / ``capture_ticks``), present.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -72,6 +74,8 @@ class InterceptParams:
     zone_radius_min: jax.Array  # m
     zone_radius_max: jax.Array
     blue_alt: jax.Array  # m: blue's start (and guard) altitude above the site
+    fixed_zones: jax.Array  # (Z, 3) civilian zones a scenario places (centre N, E, radius)
+    zones_fixed: jax.Array  # () bool: use fixed_zones instead of drawing zones on the tracks
     success_fraction: jax.Array  # fraction of the flying hostiles that must be captured
     # The scripted baseline's constants.
     pursuit_speed: jax.Array  # m/s
@@ -152,6 +156,15 @@ class Intercept:
     n_adversaries: int = 2
     n_zones: int = 2  # civilian zones; zone z lies on hostile z % M's track
     name: str = "intercept"
+    signals: ClassVar[dict[str, str]] = {
+        "capture": "hostiles this drone captured this tick",
+        "capture_progress": "its largest hold on a hostile in play over capture_ticks",
+        "leak": "hostiles that reached the site this tick (team)",
+        "civilian_violation": "captures this drone completed inside a civilian zone this tick (hard stop)",
+        "closest_hostile": "m to the nearest hostile in play (0 when none)",
+        "hostiles_in_zone": "hostiles in play inside a civilian zone, where the ROE forbid capture (team)",
+        "crashed": "1 on the tick this drone crashed",
+    }
     layout: str = "obs_v2"
     hard_stop_signals: tuple[str, ...] = ("civilian_violation",)
 
@@ -162,7 +175,7 @@ class Intercept:
             hostile_alt_min=f(15.0), hostile_alt_max=f(30.0), hostile_speed=f(6.0), weave_amp=f(0.5), weave_period=f(12.0),
             captured_alt=f(2.0), capture_radius=f(5.0), capture_ticks=jnp.int32(20), sensing_range=f(300.0), track_noise=f(0.3),
             zone_distance_min=f(150.0), zone_distance_max=f(180.0), zone_lateral=f(10.0), zone_radius_min=f(40.0), zone_radius_max=f(55.0),
-            blue_alt=f(15.0), success_fraction=f(1.0),
+            blue_alt=f(15.0), fixed_zones=jnp.zeros((self.n_zones, 3), jnp.float32), zones_fixed=jnp.asarray(False), success_fraction=f(1.0),
             pursuit_speed=f(13.0), pursuit_gain=f(1.0), brake_accel=f(3.0), capture_height=f(3.0),
             standoff=f(9.0), hold_margin=f(4.0), hold_lookahead=f(1.5),
         )
@@ -187,7 +200,7 @@ class Intercept:
         centre = out[track] * zone_d[:, None] + across[track] * zone_l[:, None]
         blue = jnp.stack([jnp.zeros(n), (jnp.arange(n) - (n - 1) / 2) * 6.0, jnp.full((n,), -tp.blue_alt)], -1)
         state = InterceptState(
-            zones=jnp.concatenate([centre, zone_r[:, None]], -1),
+            zones=jnp.where(tp.zones_fixed, tp.fixed_zones, jnp.concatenate([centre, zone_r[:, None]], -1)),
             speed=tp.hostile_speed * jax.random.uniform(k_spd, (m,), minval=0.85, maxval=1.15),
             cruise_alt=alt,
             weave_phase=jax.random.uniform(k_ph, (m, 2), maxval=2 * jnp.pi),
@@ -254,6 +267,7 @@ class Intercept:
             "leak": jnp.sum(leak).astype(jnp.float32),
             "civilian_violation": jnp.sum(violating, axis=1).astype(jnp.float32),
             "closest_hostile": jnp.where(jnp.isfinite(closest), closest, 0.0),
+            "hostiles_in_zone": jnp.sum(still & in_zone).astype(jnp.float32),
             "crashed": crashed.astype(jnp.float32),
         }
         terminated = new.crashed_any | new.violation | any_leak | ~jnp.any(still)
@@ -297,14 +311,6 @@ class Intercept:
         z = min(4, self.n_zones)
         return out.at[4 : 4 + 3 * z].set((task.zones[:z] / obs.POS_SCALE).reshape(-1))
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        return (
-            10.0 * signals["capture"]
-            - 50.0 * signals["civilian_violation"]
-            - 20.0 * signals["leak"]
-            - 10.0 * signals["crashed"]
-            - 0.001 * signals["closest_hostile"]
-        )
 
     # -- red -----------------------------------------------------------------------------------
 

@@ -25,6 +25,8 @@ coverage fraction; altitude minus the patrol altitude / 10 m (true altitude: a b
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -84,6 +86,14 @@ class Patrol:
     n_agents: int = 4
     n_checkpoints: int = 16
     name: str = "patrol"
+    signals: ClassVar[dict[str, str]] = {
+        "visited": "checkpoints this drone visited this tick",
+        "refreshed": "staleness this drone removed (visited checkpoints' ages over max_gap_s)",
+        "gap_opened": "checkpoints that became gaps this tick (team)",
+        "max_age": "s, the stalest checkpoint's age (team)",
+        "coverage": "fraction of checkpoints visited at least once (team)",
+        "crashed": "1 on the tick this drone crashed",
+    }
     layout: str = "obs_v1"
     hard_stop_signals: tuple[str, ...] = ()  # nothing here breaches rules of engagement
 
@@ -205,8 +215,6 @@ class Patrol:
         sampled = age[::stride][:8]
         return jnp.zeros(16).at[:8].set(summary).at[8 : 8 + sampled.shape[0]].set(sampled)
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        return signals["refreshed"] - 5.0 * signals["gap_opened"] - 10.0 * signals["crashed"]
 
     def scripted_policy(self, state: EnvState) -> jax.Array:
         """Pure pursuit along the loop: fly at the cruise speed towards the next checkpoint, hold

@@ -62,6 +62,8 @@ that red drone's capture progress on this drone, present. Drones out of play det
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -142,6 +144,7 @@ class PayloadState:
     jammed: jax.Array  # (N,) bool this tick
     spoofed: jax.Array  # (N,) bool this tick
     spoof_ticks: jax.Array  # (N,) int32 ticks inside the current spoofing zone
+    jam_exposed: jax.Array  # (N,) bool: jammed at some tick of this episode
     gps: jax.Array  # (N, 3) the GPS position as received (after EW; zero without a fix)
     gps_ok: jax.Array  # (N,) bool: a fix this tick
     nav: jax.Array  # (N, 3) the navigation filter's position estimate
@@ -213,6 +216,16 @@ class Payload:
     n_jam_zones: int = 1  # jamming zone j lies on the route to the last drop zones
     n_spoof_zones: int = 2  # spoofing zone s surrounds drop zone s % D
     name: str = "payload"
+    signals: ClassVar[dict[str, str]] = {
+        "delivered": "1 on the tick this drone drops its payload",
+        "delivered_after_jamming": "1 on the tick this drone delivers, having been jammed earlier in the episode",
+        "lost": "1 on the tick red captures this drone",
+        "distance_to_drop": "m, true horizontal distance to its drop zone while it carries (0 otherwise)",
+        "jammed": "1 while inside a jamming zone",
+        "spoofed": "1 while its GPS is spoofed",
+        "spoof_rejected": "1 on the tick a spoofing jump begins and its navigation filter rejects the fix",
+        "crashed": "1 on the tick this drone crashed",
+    }
     layout: str = "obs_v2"
     hard_stop_signals: tuple[str, ...] = ()
 
@@ -271,7 +284,7 @@ class Payload:
             dz=dz, jam=jam, spoof=spoof, spoof_dir=spoof_dir, red_phase=phase,
             carrying=jnp.ones(n, bool), delivered=jnp.zeros(n, bool), lost=jnp.zeros(n, bool),
             hold=jnp.zeros((m, n), jnp.int32), identified=jnp.zeros((n, m), bool), track_err=jnp.zeros((n, m, 3)),
-            jammed=jnp.zeros(n, bool), spoofed=jnp.zeros(n, bool), spoof_ticks=jnp.zeros(n, jnp.int32),
+            jammed=jnp.zeros(n, bool), spoofed=jnp.zeros(n, bool), spoof_ticks=jnp.zeros(n, jnp.int32), jam_exposed=jnp.zeros(n, bool),
             gps=blue, gps_ok=jnp.ones(n, bool), nav=blue, nav_reject=jnp.zeros(n, bool), fix_age=jnp.zeros(n),
             crashed_any=jnp.asarray(False),
         )
@@ -352,7 +365,7 @@ class Payload:
             dz=task.dz, jam=task.jam, spoof=task.spoof, spoof_dir=task.spoof_dir, red_phase=task.red_phase,
             carrying=carrying, delivered=task.delivered | drop, lost=lost, hold=hold, identified=task.identified,
             track_err=tp.track_noise * jax.random.normal(key, (n, m, 3)),
-            jammed=jammed, spoofed=spoofed, spoof_ticks=spoof_ticks,
+            jammed=jammed, spoofed=spoofed, spoof_ticks=spoof_ticks, jam_exposed=task.jam_exposed | jammed,
             gps=gps, gps_ok=gps_ok, nav=nav, nav_reject=nav_reject, fix_age=fix_age,
             crashed_any=task.crashed_any | jnp.any(crashed),
         )
@@ -366,6 +379,8 @@ class Payload:
         resolved = jnp.all(~team | new.delivered | new.lost)
         signals = {
             "delivered": drop.astype(jnp.float32),
+            "delivered_after_jamming": (drop & task.jam_exposed).astype(jnp.float32),
+            "spoof_rejected": (spoofed & nav_reject & (spoof_ticks == 1) & team).astype(jnp.float32),
             "lost": caught.astype(jnp.float32),
             "distance_to_drop": jnp.where(carrying, to_drop, 0.0),
             "jammed": (jammed & team).astype(jnp.float32),
@@ -447,8 +462,6 @@ class Payload:
             out = out.at[13:16].set(task.spoof[0] / obs.POS_SCALE)
         return out
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        return 10.0 * signals["delivered"] - 10.0 * signals["lost"] - 10.0 * signals["crashed"] - 0.002 * signals["distance_to_drop"]
 
     # -- red -----------------------------------------------------------------------------------
 

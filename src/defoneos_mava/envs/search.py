@@ -23,6 +23,8 @@ barometer).
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -72,6 +74,15 @@ class Search:
     grid: int = 12  # coverage cells per side
     lanes: int = 2  # lawnmower lanes per drone strip
     name: str = "search"
+    signals: ClassVar[dict[str, str]] = {
+        "found": "targets this drone confirmed this tick",
+        "false_positive": "decoys this drone declared as targets this tick",
+        "new_coverage": "cells this drone covered first this tick",
+        "new_area_km2": "km^2 this drone covered first this tick",
+        "revisit": "1 while this drone sweeps a cell already covered",
+        "crashed": "1 on the tick this drone crashed",
+        "retasked": "1 on the tick of the re-tasking (team)",
+    }
     layout: str = "obs_v1"
     hard_stop_signals: tuple[str, ...] = ()
 
@@ -174,6 +185,8 @@ class Search:
             "found": jnp.sum(confirmed, axis=1).astype(jnp.float32),
             "false_positive": jnp.sum(declares, axis=1).astype(jnp.float32),
             "new_coverage": first.astype(jnp.float32),
+            "new_area_km2": first.astype(jnp.float32) * (tp.area / self.grid) ** 2 / 1e6,
+            "revisit": (inside & ~first).astype(jnp.float32),
             "crashed": crashed.astype(jnp.float32),
             "retasked": retask_now.astype(jnp.float32),
         }
@@ -206,8 +219,6 @@ class Search:
         t = min(3, self.n_targets)
         return out.at[6 : 6 + 2 * t].set(((task.targets[:t] - task.centre) / obs.POS_SCALE).reshape(-1))
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        return 10.0 * signals["found"] - 20.0 * signals["false_positive"] + 0.2 * signals["new_coverage"] - 10.0 * signals["crashed"]
 
     def scripted_policy(self, state: EnvState) -> jax.Array:
         """Lawnmower: fly the planner's next sweep point at up to 8 m/s."""

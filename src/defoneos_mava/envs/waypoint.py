@@ -17,6 +17,8 @@ next landmark (3); its range / 100 m; fraction of waypoints done; 1 when finishe
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import dataclasses
 
 import jax
@@ -53,6 +55,12 @@ class Waypoint:
     n_agents: int = 1
     n_waypoints: int = 4
     name: str = "waypoint"
+    signals: ClassVar[dict[str, str]] = {
+        "distance": "m to the current waypoint",
+        "progress": "m closed on the waypoint this tick",
+        "reached": "1 on the tick a waypoint is reached",
+        "crashed": "1 on the tick this drone crashed",
+    }
     layout: str = "obs_v1"
     hard_stop_signals: tuple[str, ...] = ()
 
@@ -128,8 +136,6 @@ class Waypoint:
         flat = jnp.zeros(16).at[:12].set(jnp.pad(rel, ((0, 4 - min(4, self.n_waypoints)), (0, 0))).reshape(-1)[:12])
         return flat.at[12].set(jnp.mean(task.index / self.n_waypoints))
 
-    def reward(self, params: EnvParams, signals: dict) -> jax.Array:
-        return 0.5 * signals["progress"] + 10.0 * signals["reached"] - 10.0 * signals["crashed"]
 
     def scripted_policy(self, state: EnvState) -> jax.Array:
         """Fly along the seen bearing at a speed that falls off with the seen range (no GPS used)."""

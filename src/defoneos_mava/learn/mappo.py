@@ -358,18 +358,23 @@ def episode_totals(info: dict, pool: int, num_worlds: int) -> dict:
     return out
 
 
-def make_evaluator(env: SwarmEnv, params: EnvParams, episodes: int) -> Callable[[dict, jax.Array], EnvState]:
-    """``evaluate(actor, key)``: final states of ``episodes`` deterministic-policy episodes, one
-    jitted call. Episode i starts from ``fold_in(key, i)``, so any one can be replayed alone; red
-    (if any) flies its scripted policy, a fixed yardstick across snapshots."""
+def make_evaluator(env: SwarmEnv, params: EnvParams, episodes: int) -> Callable[..., EnvState]:
+    """``evaluate(actor, key, params=None)``: final states of ``episodes`` deterministic-policy
+    episodes, one jitted call (``params`` defaults to the stage's; new values of the same shape,
+    such as re-read reward weights, do not recompile). Episode i starts from ``fold_in(key, i)``,
+    so any one can be replayed alone; red (if any) flies its scripted policy, a fixed yardstick
+    across snapshots."""
     ticks = int(params.episode_ticks)
 
-    def one(actor: dict, key: jax.Array) -> EnvState:
-        return run_episode(env, params, lambda s, k: policy_mode(actor, s.obs.agents_view), key, ticks)
+    def one(actor: dict, key: jax.Array, p: EnvParams) -> EnvState:
+        return run_episode(env, p, lambda s, k: policy_mode(actor, s.obs.agents_view), key, ticks)
 
     @jax.jit
-    def evaluate(actor: dict, key: jax.Array) -> EnvState:
+    def run(actor: dict, key: jax.Array, p: EnvParams) -> EnvState:
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(episodes))
-        return jax.vmap(one, in_axes=(None, 0))(actor, keys)
+        return jax.vmap(one, in_axes=(None, 0, None))(actor, keys, p)
+
+    def evaluate(actor: dict, key: jax.Array, p: EnvParams | None = None) -> EnvState:
+        return run(actor, key, params if p is None else p)
 
     return evaluate

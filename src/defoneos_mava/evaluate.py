@@ -1,0 +1,54 @@
+"""``python -m defoneos_mava.evaluate``: fly a trained policy (or the family's scripted baseline)
+through a scenario's seeded episodes and report its success criteria, rewards and hard stops."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import UserError, exit_on_user_error
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m defoneos_mava.evaluate", description=__doc__)
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", type=Path, help="a stage file (RUN/stages/<id>.npz) or a run folder (its last finished stage)")
+    who.add_argument("--scripted", action="store_true", help="fly the family's scripted baseline instead")
+    p.add_argument("--scenario", type=Path, required=True, help="scenarios/scn-*.yaml")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--report", type=Path, default=None, help="folder for evaluation.json, .md and .png (default: reports/<scenario id>)")
+    p.add_argument("--rewards", type=Path, default=None, help="reward registry (default: rewards/registry.yaml)")
+    return p
+
+
+@exit_on_user_error
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    if args.episodes < 1:
+        raise UserError("must be at least 1", field="--episodes")
+    from .curriculum.evaluation import check_metrics, load_actor, run_evaluation, summarise, write_reports
+    from .envs.reward_binding import family_signals
+    from .learn.mappo import policy_mode
+    from .scenario.build import build_env, load_scenario
+
+    loaded = load_scenario(args.scenario)
+    env, params = build_env(loaded, args.rewards)
+    check_metrics(loaded.scenario.success_criteria, env, set(family_signals(env.task)) | {c.name for c in env.reward_program.custom}, loaded.path)
+    if args.scripted:
+        policy, name, digest = (lambda s, k: env.task.scripted_policy(s)), f"scripted baseline ({env.task.name})", ""
+    else:
+        actor, digest = load_actor(args.checkpoint, env.obs_size)
+        policy, name = (lambda s, k: policy_mode(actor, s.obs.agents_view)), f"checkpoint {args.checkpoint}"
+    results = run_evaluation(env, params, policy, args.episodes, args.seed)
+    summary = summarise(loaded, env, results, seed=args.seed, policy_name=name, checkpoint_digest=digest)
+    out = args.report or Path("reports") / loaded.scenario.id
+    paths = write_reports(summary, results, out)
+    a = summary["all_criteria"]
+    print(f"{loaded.scenario.id}: all criteria met in {a['met']}/{summary['episodes']} episodes ({a['rate']:.1%}, Wilson 95 % {a['wilson_95'][0]:.3f}-{a['wilson_95'][1]:.3f}); "
+          f"hard stops {summary['hard_stop_events']}; report {paths[1]}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
