@@ -1,0 +1,47 @@
+"""Canonical JSON: the one byte string every signer and verifier computes for the same value.
+
+Signatures are over bytes, so two parties must turn the same statement into the same bytes.
+The rules: object keys sorted (by code point), no whitespace, UTF-8 without escaping non-ASCII,
+and only strings, integers, booleans, null, lists and objects with string keys. Floats are
+refused because their text form is not unique across writers (``1.0`` / ``1`` / ``1e0``) and
+NaN has none; times are whole seconds and digests are hex strings, so nothing here needs one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any
+
+
+def _check(value: Any, where: str) -> None:
+    if value is None or isinstance(value, (str, bool, int)):
+        return  # bool is an int subclass; both are exact
+    if isinstance(value, float):
+        raise TypeError(f"{where}: floats are not allowed in canonical JSON (use integers)")
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            _check(item, f"{where}[{i}]")
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise TypeError(f"{where}: object keys must be strings (got {type(key).__name__})")
+            _check(item, f"{where}.{key}")
+        return
+    raise TypeError(f"{where}: {type(value).__name__} is not a JSON value")
+
+
+def canonical_json(value: Any) -> bytes:
+    """``value`` as canonical JSON bytes; ``TypeError`` for anything outside the rules."""
+    _check(value, "$")
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def digest_of(value: Any) -> str:
+    """SHA-256 (hex) of ``value``'s canonical JSON."""
+    return sha256_hex(canonical_json(value))
