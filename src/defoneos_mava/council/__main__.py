@@ -32,7 +32,11 @@ def _checkpoint_stage(path: Path) -> str | None:
     """The stage a checkpoint's document names (stage files have one; latest.npz does not)."""
     from ..learn import checkpoint as ckpt  # loads JAX: only the commands that read a checkpoint pay for it
 
-    stage = ckpt.read_document(path).get("stage")
+    try:
+        document = ckpt.read_document(path)
+    except UserError as err:
+        raise UserError(err.message, file=path, fix="give a checkpoint file written by the trainer (RUN/stages/<stage>.npz)") from None
+    stage = document.get("stage") if isinstance(document, dict) else None
     return stage if isinstance(stage, str) else None
 
 

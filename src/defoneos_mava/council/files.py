@@ -31,7 +31,11 @@ def read_bytes(path: str | Path, what: str, fix: str) -> bytes:
 
 
 def read_json(path: str | Path, what: str, fix: str) -> Any:
-    data = read_bytes(path, what, fix)
+    return parse_json_bytes(read_bytes(path, what, fix), path, what, fix)
+
+
+def parse_json_bytes(data: bytes, path: str | Path, what: str, fix: str) -> Any:
+    """JSON from bytes already read (so a digest of those bytes describes what was parsed)."""
     try:
         return json.loads(data.decode("utf-8"))
     except UnicodeDecodeError:

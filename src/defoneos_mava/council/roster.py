@@ -42,9 +42,6 @@ class Reviewer:
     def key_id(self) -> str:
         return key_id(self.public_key)
 
-    def usable_at(self, now: int) -> bool:
-        return not self.revoked and (self.expires is None or now < self.expires)
-
 
 @dataclasses.dataclass(frozen=True)
 class Roster:

@@ -97,7 +97,7 @@ def audit_checkpoint_from(size: int | None, root: str | None, path: str | Path |
         data = read_json(path, "audit checkpoint", "give a JSON file with integer 'size' and hex 'root'")
         try:
             obj = need_object(data, "(audit checkpoint)")
-            return parse_audit_checkpoint({"size": obj.get("size"), "root": obj.get("root")}, "")
+            return parse_audit_checkpoint({k: obj[k] for k in ("size", "root") if k in obj}, "")
         except UserError as err:
             raise in_file(err, path) from None
     if size is None or root is None:

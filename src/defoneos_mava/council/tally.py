@@ -18,7 +18,7 @@ from pathlib import Path
 
 from ..errors import UserError
 from .fields import in_file, need, need_format, need_object, only_keys
-from .files import read_json
+from .files import parse_json_bytes, read_json
 from .roster import Roster, key_id
 from .statement import Statement, parse_statement
 from .verdict import VERDICTS, SignedVerdict, parse_signed_verdict, signature_valid
@@ -154,8 +154,10 @@ def parse_bundle(data: object) -> ApprovalBundle:
     return ApprovalBundle(statement, tuple(verdicts), roster if isinstance(roster, dict) else None, tuple(malformed))
 
 
-def load_bundle(path: str | Path) -> ApprovalBundle:
+def load_bundle(path: str | Path, data: bytes | None = None) -> ApprovalBundle:
+    """The bundle in ``path`` (or in ``data``, its bytes already read, named by ``path``)."""
     try:
-        return parse_bundle(read_json(path, "approval bundle", BUNDLE_FIX))
+        raw = read_json(path, "approval bundle", BUNDLE_FIX) if data is None else parse_json_bytes(data, path, "approval bundle", BUNDLE_FIX)
+        return parse_bundle(raw)
     except UserError as err:
         raise (err if err.file else in_file(err, path)) from None
