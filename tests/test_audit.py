@@ -52,7 +52,6 @@ from defoneos_mava.audit.fields import (
     episode_keys_field,
     environment_field,
 )
-from defoneos_mava.audit.messages import Checkpoint
 from defoneos_mava.audit.segment import (
     CHECKPOINT_TOPIC,
     RECORD_TOPIC,
@@ -637,7 +636,7 @@ def test_trusted_checkpoint_must_belong_to_the_log(tmp_path, key, other_key):
     fails(tmp_path / "a", "signature is not valid under the log's key", trusted=forged)
 
 
-def test_segment_start_and_closing_rules(tmp_path, key, other_key):
+def test_segment_start_and_closing_rules(tmp_path, key):
     write_log(tmp_path, key, 2)
     extend_log(tmp_path, key, 1)
     path = seg(tmp_path, 1)
@@ -801,6 +800,11 @@ def test_power_loss_tails(tmp_path, key):
     last_chunk = messages(path)[-1].chunk_offset
     path.write_bytes(data[: last_chunk + 40] + bytes(len(data) - last_chunk - 40))
     assert verify_log(run).size == 2
+    # A segment file the writer had just created, never written.
+    extra = seg(run, 1)
+    extra.write_bytes(bytes(4096))
+    assert verify_log(run).segments[1].torn_bytes == 4096
+    extra.unlink()
     # But damage followed by an intact chunk is corruption, wherever it sits.
     first_chunk = messages(path)[0].chunk_offset
     damaged = bytearray(data)

@@ -218,8 +218,11 @@ class SegmentReader:
     def _read(self, f: BinaryIO, size: int) -> Iterator[SegmentMessage]:
         head = f.read(len(MAGIC))
         if head != MAGIC:
-            if len(head) < len(MAGIC) and (MAGIC.startswith(head) or not any(head)):
+            if len(head) < len(MAGIC) and MAGIC.startswith(head):
                 self._torn(0, size, "the file ends inside the MCAP magic")
+                return
+            if _all_zero(f, 0):
+                self._torn(0, size, "the file was allocated but never written")
                 return
             raise SegmentCorrupt(self.path, 0, "not an MCAP file (bad magic)")
         crc = zlib.crc32(MAGIC)
@@ -321,6 +324,14 @@ class SegmentReader:
                 return False
             offset += RECORD_HEADER + length
         return True
+
+
+def _all_zero(f: BinaryIO, start: int) -> bool:
+    f.seek(start)
+    while block := f.read(1 << 16):
+        if any(block):
+            return False
+    return True
 
 
 def _chunk_is_intact(body: bytes) -> bool:
