@@ -183,3 +183,9 @@ def test_reset_and_step_bit_identical_in_two_fresh_processes():
 
     assert run("formation-v0", 5) == run("formation-v0", 5)
     assert run("formation-v0", 5) != run("formation-v0", 6)
+
+
+def test_reward_docs_are_generated_from_the_registry_and_the_signals():
+    from defoneos_mava.envs.docs import rewards_markdown
+
+    assert (ROOT / "docs" / "rewards.md").read_text() == rewards_markdown(), "run python -m defoneos_mava.envs.docs"

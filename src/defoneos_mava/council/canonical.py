@@ -1,17 +1,17 @@
-"""Canonical JSON: the one byte string every signer and verifier computes for the same value.
+"""Canonical JSON for council documents: the audit log's RFC 8785 form (``audit.canonical``),
+restricted to strings, integers, booleans, null, lists and objects with string keys.
 
 Signatures are over bytes, so two parties must turn the same statement into the same bytes.
-The rules: object keys sorted (by code point), no whitespace, UTF-8 without escaping non-ASCII,
-and only strings, integers, booleans, null, lists and objects with string keys. Floats are
-refused because their text form is not unique across writers (``1.0`` / ``1`` / ``1e0``) and
-NaN has none; times are whole seconds and digests are hex strings, so nothing here needs one.
+Floats are refused here as well, so that a reviewer's own tooling never has to reproduce JCS
+number formatting: times are whole seconds and digests are hex strings.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 from typing import Any
+
+from ..audit.canonical import canonical_json as _jcs
 
 
 def _check(value: Any, where: str) -> None:
@@ -35,7 +35,7 @@ def _check(value: Any, where: str) -> None:
 def canonical_json(value: Any) -> bytes:
     """``value`` as canonical JSON bytes; ``TypeError`` for anything outside the rules."""
     _check(value, "$")
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
+    return _jcs(value)
 
 
 def sha256_hex(data: bytes) -> str:

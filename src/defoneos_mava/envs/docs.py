@@ -38,7 +38,47 @@ def tasks_markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
+def rewards_markdown() -> str:
+    """docs/rewards.md: every registry term and every signal an expression may read."""
+    from ..rewards.registry import BUILTIN_SIGNALS, OPERATOR_SIGNALS
+    from .reward_binding import family_classes, load
+    from .signals import COMMON_SIGNALS
+
+    registry, custom = load()
+    lines = [
+        "# Rewards: the registry and its signals",
+        "",
+        "Generated from `rewards/registry.yaml`, `rewards/custom.py` and the families' declared signals by",
+        "`python -m defoneos_mava.envs.docs`; do not edit by hand. How a term's value is computed, who",
+        "receives it, and how to add or re-weight one: `rewards/registry.yaml`'s header and",
+        "`docs/training.md`.",
+        "",
+        "| term | category | expression | when | weight | hard stop | applies to | unit |",
+        "| --- | --- | --- | --- | ---: | --- | --- | --- |",
+    ]
+    for t in registry.terms:
+        lines.append(f"| `{t.name}` | {t.category} | `{t.expression}` | {t.when} | {t.weight:g} | {'yes' if t.hard_stop else ''} | {t.applies_to} | {t.unit} |")
+    lines += ["", "## Profiles (the weights each family trains with; unnamed terms weigh 0)", ""]
+    for family, weights in registry.profiles.items():
+        lines.append(f"- **{family}**: " + ", ".join(f"`{k}` {('default' if v is None else f'{v:g}')}" for k, v in weights.items()))
+    lines += ["", "## Signals", "", "Built-ins (every family):", ""]
+    lines += [f"- `{k}`: {v}" for k, v in BUILTIN_SIGNALS.items()]
+    lines += ["", "Common, from the env core (every family, per blue drone):", ""]
+    lines += [f"- `{k}`: {v}" for k, v in COMMON_SIGNALS.items()]
+    lines += ["", "Custom, from `rewards/custom.py`:", ""]
+    lines += [f"- `{c.name}`: {c.description}" for c in custom] or ["- none"]
+    for cls in family_classes():
+        lines += ["", f"Family `{cls.name}`:", ""]
+        lines += [f"- `{k}`: {v}" for k, v in cls.signals.items()]
+    lines += ["", "Operator-only (counted by the runner, never part of a reward):", ""]
+    lines += [f"- `{k}`: {v}" for k, v in OPERATOR_SIGNALS.items()]
+    return "\n".join(lines) + "\n"
+
+
+DOCS = {"docs/observations.md": markdown_table, "docs/tasks.md": tasks_markdown, "docs/rewards.md": rewards_markdown}
+
+
 if __name__ == "__main__":
-    for path, text in ((Path("docs/observations.md"), markdown_table()), (Path("docs/tasks.md"), tasks_markdown())):
+    for path, text in ((Path(k), f()) for k, f in DOCS.items()):
         path.write_text(text)
         print(f"wrote {path}")
