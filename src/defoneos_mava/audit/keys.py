@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
 import stat
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from ..errors import UserError
+from ..fileio import atomic_write
 
 PRIVATE_KEY_FILE = "audit_ed25519"
 PUBLIC_KEY_FILE = "audit_ed25519.pub"
@@ -125,33 +125,3 @@ def _read_key_file(path: Path, what: str) -> bytes:
     if not path.is_file():
         raise UserError(f"{what} path is not a file", file=path, fix=f"pass the {what} file itself")
     return path.read_bytes()
-
-
-def atomic_write(path: Path, data: bytes, *, mode: int = 0o644) -> None:
-    """Write ``data`` to ``path`` so readers see either the old file or all of the new one.
-
-    The temporary file is created with its final permissions (never briefly world-readable) and
-    fsynced before the rename; the folder is fsynced after it so the new name survives a crash.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)  # the umask may have narrowed the mode given to open()
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
-
-
-def fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

@@ -28,7 +28,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 
 from ..errors import UserError
 from .canonical import CanonicalJSONError, canonical_json, parse_canonical
-from .keys import atomic_write, key_id, raw_public_key
+from ..fileio import atomic_write
+from .keys import key_id, raw_public_key
 from .merkle import HASH_SIZE, leaf_hash
 
 GENESIS_HASH = bytes(HASH_SIZE)

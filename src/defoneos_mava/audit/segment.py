@@ -47,7 +47,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
 from .. import __version__
 from .canonical import canonical_json
-from .keys import fsync_dir
+from ..fileio import fsync_dir
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_HEADER = 9  # opcode (1 byte) + length (8 bytes)

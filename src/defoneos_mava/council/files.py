@@ -10,11 +10,11 @@ council's command line, which reviewers run on their own machines, does not load
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from ..errors import UserError
+from ..fileio import atomic_write, write_new_private
 from .canonical import canonical_json
 
 
@@ -44,34 +44,8 @@ def parse_json_bytes(data: bytes, path: str | Path, what: str, fix: str) -> Any:
         raise UserError(f"{what} is not valid JSON ({err.msg})", file=path, line=err.lineno, fix=fix) from None
 
 
-def _write_temp(path: Path, data: bytes, mode: int) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    try:
-        os.fchmod(fd, mode)  # the umask can only remove bits; make the mode exact
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view):]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    return tmp
-
-
-def _sync_folder(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def write_atomic(path: str | Path, data: bytes, mode: int = 0o644) -> None:
-    path = Path(path)
-    tmp = _write_temp(path, data, mode)
-    os.replace(tmp, path)
-    _sync_folder(path.parent)
+    atomic_write(path, data, mode=mode)
 
 
 def write_json(path: str | Path, value: Any) -> None:
@@ -81,15 +55,5 @@ def write_json(path: str | Path, value: Any) -> None:
 
 def write_private(path: str | Path, data: bytes) -> None:
     """Write a secret: 0600 from creation, atomic, and never over an existing file."""
-    path = Path(path)
-    taken = UserError("a key file is already there; it was not overwritten", file=path, fix="choose another path, or move the old key away first")
-    if path.exists():
-        raise taken
-    tmp = _write_temp(path, data, 0o600)
-    try:
-        os.link(tmp, path)  # unlike rename, fails if the target appeared meanwhile
-    except FileExistsError:
-        raise taken from None
-    finally:
-        os.unlink(tmp)
-    _sync_folder(path.parent)
+    if not write_new_private(path, data):
+        raise UserError("a key file is already there; it was not overwritten", file=path, fix="choose another path, or move the old key away first")
