@@ -117,7 +117,7 @@ def load_registry(path: str | Path | None, signal_names: Mapping[str, str] | set
     for i, term in enumerate(parsed.terms):
         where = dict(file=path, line=lines.get(("terms", i, "expression"), lines.get(("terms", i))), field=f"terms.{i}.expression ({term.name})")
         if term.name in expressions:
-            raise UserError(f"term {term.name!r} appears twice", **{**where, "field": f"terms.{i}.name"}, fix="give every term its own name")
+            raise UserError(f"term {term.name!r} appears twice", **{**where, "line": lines.get(("terms", i, "name"), where["line"]), "field": f"terms.{i}.name"}, fix="give every term its own name")
         allowed = set(OPERATOR_SIGNALS) if term.applies_to == "operator" else agent_signals
         try:
             expressions[term.name] = compile_expression(term.expression, allowed)
