@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> None:
 
     loaded = load_scenario(args.scenario)
     env, params = build_env(loaded, args.rewards)
-    check_metrics(loaded.scenario.success_criteria, env, set(family_signals(env.task)) | {c.name for c in env.reward_program.custom}, loaded.path)
+    check_metrics(loaded.scenario.success_criteria, env, set(family_signals(env.task)) | {c.name for c in env.reward_program.custom}, loaded.path, loaded.lines)
     if args.scripted:
         policy, name, digest = (lambda s, k: env.task.scripted_policy(s)), f"scripted baseline ({env.task.name})", ""
     else:

@@ -70,12 +70,12 @@ def _criterion_value(c: Criterion, final: Any, i: int) -> float:
     return float(table[name][i])
 
 
-def check_metrics(criteria: list[Criterion], env: SwarmEnv, signal_names: set[str], file: Path) -> None:
+def check_metrics(criteria: list[Criterion], env: SwarmEnv, signal_names: set[str], file: Path, lines: dict | None = None) -> None:
     for k, c in enumerate(criteria):
         if "." in c.metric and c.metric.split(".", 1)[1] not in signal_names:
             raise UserError(
                 f"criterion metric {c.metric!r} reads a signal the {env.task.name} family does not have",
-                file=file, field=f"success_criteria.{k}.metric", fix=f"use total.<signal> or final.<signal> with one of {sorted(signal_names)}",
+                file=file, line=(lines or {}).get(("success_criteria", k, "metric")), field=f"success_criteria.{k}.metric", fix=f"use total.<signal> or final.<signal> with one of {sorted(signal_names)}",
             )
 
 

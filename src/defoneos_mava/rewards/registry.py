@@ -173,7 +173,7 @@ class RewardProgram:
             return jnp.zeros((n, 0), jnp.float32)
         return jnp.stack(columns, axis=-1) * weights[None, :]
 
-    def weights(self, overrides: Mapping[str, float | None] | None = None, *, file: str | Path | None = None, field: str = "rewards") -> np.ndarray:
+    def weights(self, overrides: Mapping[str, float | None] | None = None, *, file: str | Path | None = None, field: str = "rewards", lines: Mapping[str, int | None] | None = None) -> np.ndarray:
         """The (T,) weights: the family profile, with ``overrides`` (term -> weight, or None for
         the registry's default) on top. An override of a term this family cannot compute is an
         error naming it."""
@@ -182,7 +182,7 @@ class RewardProgram:
             if name not in self.names:
                 raise UserError(
                     f"reward term {name!r} cannot apply to the {self.family} family (unknown term, an operator-only term, or one that reads signals this family does not have)",
-                    file=file, field=f"{field}.{name}", fix=f"use some of {list(self.names)}",
+                    file=file, line=(lines or {}).get(name), field=f"{field}.{name}", fix=f"use some of {list(self.names)}",
                 )
             i = self.names.index(name)
             w[i] = np.float32(self.registry_defaults[i] if value is None else value)

@@ -128,17 +128,19 @@ def _task(s: Scenario) -> Any:
     return Contest(n, m, bvr=s.task.bvr)
 
 
-def _set_fields(obj: Any, values: dict[str, Any], file: Path, field: str) -> Any:
+def _set_fields(obj: Any, values: dict[str, Any], file: Path, field: str, lines: dict | None = None) -> Any:
     known = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    lines = lines or {}
     for name, value in values.items():
+        line = lines.get(name)
         if name not in known:
-            raise UserError(f"unknown parameter {name!r} of this family", file=file, field=f"{field}.{name}", fix=f"use some of {sorted(known)}")
+            raise UserError(f"unknown parameter {name!r} of this family", file=file, line=line, field=f"{field}.{name}", fix=f"use some of {sorted(known)}")
         try:
             new = jnp.asarray(np.asarray(value), known[name].dtype)
         except (TypeError, ValueError):
-            raise UserError(f"{name} must be a number or a list of numbers (got {value!r})", file=file, field=f"{field}.{name}") from None
+            raise UserError(f"{name} must be a number or a list of numbers (got {value!r})", file=file, line=line, field=f"{field}.{name}") from None
         if new.shape != known[name].shape:
-            raise UserError(f"{name} must have shape {list(known[name].shape)} (got {list(new.shape)})", file=file, field=f"{field}.{name}")
+            raise UserError(f"{name} must have shape {list(known[name].shape)} (got {list(new.shape)})", file=file, line=line, field=f"{field}.{name}")
         obj = replace(obj, **{name: new})
     return obj
 
@@ -161,7 +163,7 @@ def _airspace(s: Scenario) -> common.Airspace:
     return space
 
 
-def _family_params(s: Scenario, task_params: Any, file: Path) -> Any:
+def _family_params(s: Scenario, task_params: Any, file: Path, lines: dict | None = None) -> Any:
     """The family's own parameters: what the environment and red behaviour imply, then the
     operator's ``task.params`` on top."""
     implied: dict[str, Any] = {}
@@ -178,7 +180,11 @@ def _family_params(s: Scenario, task_params: Any, file: Path) -> Any:
             implied.update(jam_radius_min=0.0, jam_radius_max=0.0)
         if not env.gps_spoofing:
             implied.update(spoof_radius_min=0.0, spoof_radius_max=0.0)
-    return _set_fields(task_params, {**implied, **s.task.params}, file, "task.params")
+    lines = lines or {}
+    where = {k: lines.get(("task", "params", k)) for k in s.task.params}
+    if s.red_force is not None:  # red_force.params feed the same family parameters
+        where.update({k: lines.get(("red_force", "params", k)) for k in s.red_force.params if k not in s.task.params})
+    return _set_fields(task_params, {**implied, **s.task.params}, file, "task.params", where)
 
 
 def build_env(loaded: LoadedScenario, registry_path: str | Path | None = None, reward_overrides: dict | None = None) -> tuple[SwarmEnv, EnvParams]:
@@ -189,7 +195,7 @@ def build_env(loaded: LoadedScenario, registry_path: str | Path | None = None, r
     task = _task(s)
     base = SwarmEnv(task, s.blue_force.count, airframe=s.blue_force.airframe, n_adversaries=task.n_adversaries if hasattr(task, "n_adversaries") else 0, adversary_airframe=red_airframe)
     env = dataclasses.replace(base, rewards=program_for(task, registry_path))
-    weights = env.reward_program.weights({**s.rewards, **(reward_overrides or {})}, file=file, field="rewards")
+    weights = env.reward_program.weights({**s.rewards, **(reward_overrides or {})}, file=file, field="rewards", lines={k: loaded.lines.get(("rewards", k)) for k in s.rewards})
     jam_denies = s.environment.ew_jamming and s.task.family != "payload"  # payload models its jamming zones itself
     sensors = perfect_sensors(**FIELD_SENSORS, gps_denied=s.environment.gps_denied or jam_denies)
     params = env.default_params(
@@ -197,7 +203,7 @@ def build_env(loaded: LoadedScenario, registry_path: str | Path | None = None, r
         gyro_bias_walk=0.001, accel_bias_walk=0.01, comms_dropout=s.environment.comms_dropout, randomization=1.0,
         episode_ticks=int(round(s.episode.duration_s / TICK_S)), airspace=_airspace(s), reward_weights=weights,
     )
-    params = replace(params, task=_family_params(s, params.task, file))
+    params = replace(params, task=_family_params(s, params.task, file, loaded.lines))
     blue, red = spawn_points(s.blue_force, s.origin), spawn_points(s.red_force, s.origin)
     pos, fixed = np.zeros((env.n_drones, 3), np.float32), np.zeros((env.n_drones,), bool)
     if blue is not None:

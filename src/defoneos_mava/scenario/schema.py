@@ -221,13 +221,21 @@ class Scenario(pydantic.BaseModel):
     council: Council = Council()
     metadata: Metadata = Metadata()
 
+    @pydantic.field_validator("red_force")
+    @classmethod
+    def _behaviour(cls, red: RedForce | None, info: pydantic.ValidationInfo) -> RedForce | None:
+        # Here rather than in _consistent so the error names red_force (and its line), not the
+        # top level. task is validated first (field order); when it failed, _consistent is moot.
+        task = info.data.get("task")
+        if red is not None and task is not None:
+            wanted = BEHAVIOURS[red.behavior]
+            if wanted != task.family:
+                raise ValueError(f"red behaviour {red.behavior!r} is modelled by the {wanted} family, not {task.family}")
+        return red
+
     @pydantic.model_validator(mode="after")
     def _consistent(self) -> "Scenario":
         family = self.task.family
-        if self.red_force is not None:
-            wanted = BEHAVIOURS[self.red_force.behavior]
-            if wanted != family:
-                raise ValueError(f"red behaviour {self.red_force.behavior!r} is modelled by the {wanted} family, not {family}")
         if family in ("intercept", "payload", "contest") and (self.red_force is None or self.red_force.count == 0):
             raise ValueError(f"the {family} family needs a red_force of drones")
         if self.blue_force.count == 0:
