@@ -25,6 +25,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="run seed (default: the curriculum's)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="chunks between checkpoints (default: by preset)")
     p.add_argument("--from-run", type=Path, default=None, help="a finished run folder whose stages can serve init_from")
+    p.add_argument("--audit-key", type=Path, default=None, help="Ed25519 private key that signs the audit log (python -m defoneos_mava.audit keygen); default: a run-local key in RUN/audit/keys/, which proves integrity, not authorship")
+    p.add_argument("--rewards", type=Path, default=None, help="reward registry file (default: rewards/registry.yaml); re-read between chunks when it changes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     return p
 
@@ -41,7 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     output = args.output or Path("runs") / load_curriculum(args.curriculum).name
     options = RunOptions(
         curriculum=args.curriculum, output=output, stages=args.stages, resume=args.resume, preset=args.preset,
-        seed=args.seed, checkpoint_every=args.checkpoint_every, from_run=args.from_run, progress=not args.no_progress and sys.stderr.isatty(),
+        seed=args.seed, checkpoint_every=args.checkpoint_every, from_run=args.from_run, audit_key=args.audit_key, rewards=args.rewards, progress=not args.no_progress and sys.stderr.isatty(),
     )
     try:
         results = run(options)

@@ -13,7 +13,13 @@ descends from there) and gate attempt a evaluates episode i with
 
 Run folder: ``run.json`` (what was run), ``checkpoints/latest.npz`` (full learner state, host
 progress and the opponent pool, atomically replaced), ``stages/<id>.npz`` (each passed stage's
-networks), ``metrics.jsonl``, ``tensorboard/``, ``results.json``, ``report.md``, ``plots/``.
+networks), ``metrics.jsonl``, ``tensorboard/``, ``results.json``, ``report.md``, ``plots/``,
+``audit/`` (the signed audit log: one record per chunk, per gate attempt and per change of reward
+weights; ``audit/keys/`` holds the run-local key when no ``--audit-key`` is given).
+
+Reward weights: the stage's env is built over ``--rewards`` (default the project registry);
+between chunks a changed file's new weights go into the running state without a recompile
+(``reweight``).
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import hashlib
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -32,16 +38,20 @@ import pydantic
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from ..envs.core import TICK_S
+from ..audit import AuditLog
 from ..errors import UserError
 from ..learn import checkpoint as ckpt
 from ..learn import networks as nets
 from ..learn.mappo import Learner, LearnerState, PPOConfig, ValueNorm, make_evaluator, make_learner
 from ..learn.selfplay import SnapshotPool
+from ..rewards.registry import default_registry_path
 from ..struct import replace
+from .audit_trail import StageAudit, open_log, plain
 from .gate import GateResult, judge
 from .report import MetricsLog, write_report
 from .schema import Curriculum, Stage, load_curriculum
-from .stage_env import build_stage_env
+from .reweight import RegistryWatcher, Reweight
+from .stage_env import StageEnv, build_stage_env
 
 # Learner sizes per preset: ``smoke`` fits a laptop CPU, ``full`` one H100/H200. A stage's
 # ``overrides.learner`` goes on top.
@@ -72,6 +82,10 @@ class RunOptions:
     checkpoint_every: int | None = None
     progress: bool = True
     from_run: Path | None = None  # another run folder whose stages/ may serve init_from
+    audit_key: Path | None = None  # Ed25519 private key; default a run-local one under audit/keys/
+    rewards: Path | None = None  # reward registry file; default the project's
+    # Called after every chunk with (stage id, chunk, learner): tests use it to change files mid-run.
+    between_chunks: Callable[[str, int, Learner], None] | None = None
 
 
 @dataclasses.dataclass
@@ -99,6 +113,11 @@ class RunContext:
     log: MetricsLog
     results: list[dict]
     tb_step: int = 0
+    audit: AuditLog | None = None
+
+    @property
+    def registry_path(self) -> Path:
+        return self.options.rewards or default_registry_path()
 
 
 # -- the run ----------------------------------------------------------------------------------
@@ -110,6 +129,8 @@ def run(options: RunOptions) -> list[dict]:
     if options.preset not in PRESETS:
         raise UserError(f"unknown preset {options.preset!r}", field="--preset", fix=f"use one of {sorted(PRESETS)}")
     seed = curriculum.seed if options.seed is None else options.seed
+    if options.rewards is not None and not Path(options.rewards).is_file():
+        raise UserError("reward registry file not found", file=options.rewards, field="--rewards", fix="pass a registry YAML file (see rewards/registry.yaml), or leave --rewards out for the project's")
     out = options.output
     run_info = _run_identity(options, curriculum, stages, seed)
     latest = out / "checkpoints" / "latest.npz"
@@ -128,6 +149,10 @@ def run(options: RunOptions) -> list[dict]:
         results=list(doc["results"]) if doc else [], tb_step=doc["tb_step"] if doc else 0,
     )
     try:
+        ctx.audit = open_log(out, run_info, options.audit_key, resume=options.resume)
+        if options.resume:
+            ctx.audit.append({"kind": "resume", "stage_index": doc["stage_index"] if doc else 0, "chunk": doc["progress"]["chunk"] if doc and doc.get("in_stage") else 0})
+            ctx.audit.checkpoint()
         first = doc["stage_index"] if doc else 0
         for index in range(first, len(stages)):
             resume_doc = doc if (doc and index == doc["stage_index"] and doc.get("in_stage")) else None
@@ -144,6 +169,8 @@ def run(options: RunOptions) -> list[dict]:
         write_report(out, run_info, ctx.results)
         return ctx.results
     finally:
+        if ctx.audit is not None:
+            ctx.audit.close()
         ctx.log.close()
 
 
@@ -152,11 +179,14 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
     opts = ctx.options
     file = opts.curriculum
     setup_started = time.perf_counter()
-    env, env_params = build_stage_env(stage.env, stage.overrides.env, file)
+    built = build_stage_env(stage.env, stage.overrides.env, file, registry_path=ctx.registry_path, rewards=stage.rewards)
+    env, env_params = built.env, built.params
     config = _learner_config(opts.preset, stage, file)
     learner = make_learner(config, env, env_params, devices=_devices(config))
     stage_key = jax.random.fold_in(jax.random.PRNGKey(ctx.seed), [s.id for s in ctx.curriculum.stages].index(stage.id))
     evaluate = make_evaluator(env, env_params, stage.eval_episodes)
+    audit = _stage_audit(ctx, stage, built, config)
+    watcher = RegistryWatcher.start(ctx.registry_path, env.task, env.reward_program, stage.rewards, np.asarray(env_params.reward_weights))
     agents = int(np.sum(np.asarray(env_params.team_mask)))
     pool = SnapshotPool.empty() if learner.selfplay else None
 
@@ -179,7 +209,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
         task = bar.add_task(stage.id, total=prog.budget, completed=prog.episodes, stage=stage.id, updates=0, rate="-", success="-")
         while True:
             if prog.episodes >= prog.budget:
-                gate = _attempt_gate(ctx, stage, prog, evaluate, state, stage_key, agents)
+                gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
                 if gate.passed or prog.phase == "extra":
                     break
                 prog.phase, prog.budget = "extra", prog.budget + stage.extra_budget
@@ -193,31 +223,38 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
             if not bool(metrics["finite"]):
                 raise TrainingDiverged(f"stage {stage.id}, chunk {prog.chunk + 1}: NaN or Inf in the loss or the parameters; training stopped. {_last_good(opts.output)}")
             prog.chunk += 1
+            first_episode = prog.episodes
             prog.episodes += int(metrics["episodes"])
             prog.window_episodes += int(metrics["episodes"])
             prog.window_successes += int(metrics["sum_success"])
             prog.wall_s += seconds
             prog.world_steps += config.updates_per_chunk * config.rollout_len * config.num_worlds
             success = _log_chunk(ctx, stage, prog, metrics, seconds, learner, agents)
+            _audit(ctx, audit, audit.chunk_body(chunk=prog.chunk, first_episode=first_episode, metrics=metrics, parameters=ckpt.tree_digest(state.actor)))
+            if opts.between_chunks is not None:
+                opts.between_chunks(stage.id, prog.chunk, learner)
+            change = watcher.poll()
+            if change is not None:
+                state, env_params = _apply_reweight(ctx, stage, prog, change, state, env_params, audit)
             if pool is not None:
                 _selfplay_bookkeeping(ctx, index, prog, pool, metrics, state, config)
                 state = replace(state, opponents=pool.stacked(prog.opponents))
             bar.update(task, completed=min(prog.episodes, prog.budget), updates=int(state.updates), rate=f"{learner.agent_steps_per_chunk() / seconds:.3g}", success=f"{success:.2f}")
             if _gate_due(prog, stage, config):
-                gate = _attempt_gate(ctx, stage, prog, evaluate, state, stage_key, agents)
+                gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
                 if gate.passed:
                     break
             if prog.chunk % every == 0:
                 _save_in_stage(ctx, index, learner, state, pool, prog, note)
 
     assert gate is not None
-    ckpt.save(opts.output / "stages" / f"{stage.id}.npz", {"actor": state.actor, "critic": state.critic, "value_norm": state.value_norm}, {"stage": stage.id, "gate": dataclasses.asdict(gate)})
+    ckpt.save(opts.output / "stages" / f"{stage.id}.npz", {"actor": state.actor, "critic": state.critic, "value_norm": state.value_norm}, {"stage": stage.id, "gate": dataclasses.asdict(gate), "bft_council": stage.bft_council})
     steps = prog.world_steps * agents
     return {
         "id": stage.id, "env": stage.env, "passed": gate.passed, "episodes": prog.episodes, "world_steps": prog.world_steps,
         "agent_steps": steps, "wall_s": prog.wall_s, "agent_steps_per_s": steps / max(prog.wall_s, 1e-9),
         "threshold": stage.success_threshold, "gate": dataclasses.asdict(gate), "gate_summary": gate.summary(),
-        "attempts": prog.attempts, "note": note, "audit_records": None,
+        "attempts": prog.attempts, "note": note, "audit_records": audit.records,
         "learner": config.model_dump(mode="json"), "elo": pool.document() if pool is not None else None,
     }
 
@@ -237,10 +274,10 @@ def _gate_due(prog: StageProgress, stage: Stage, config: PPOConfig) -> bool:
     return prog.window_episodes >= window and prog.window_successes >= GATE_TRIGGER * stage.success_threshold * prog.window_episodes
 
 
-def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, state: LearnerState, stage_key: jax.Array, agents: int) -> GateResult:
+def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, env_params, state: LearnerState, stage_key: jax.Array, agents: int, audit: StageAudit) -> GateResult:
     t0 = time.perf_counter()
     key = jax.random.fold_in(jax.random.fold_in(stage_key, 1), prog.attempts)
-    final = jax.device_get(evaluate(state.actor, key))
+    final = jax.device_get(evaluate(state.actor, key, env_params))  # env_params: with any re-read reward weights
     gate = judge(
         final.success, final.metrics["return"], np.asarray(final.step) * TICK_S, final.metrics["hard_stops"], final.metrics["crashes"],
         threshold=stage.success_threshold, agents=agents,
@@ -250,6 +287,7 @@ def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, 
     prog.wall_s += time.perf_counter() - t0
     record = {"kind": "gate", "stage": stage.id, "attempt": prog.attempts, "stage_episodes": prog.episodes, **dataclasses.asdict(gate)}
     ctx.log.write(record, ctx.tb_step, {f"{stage.id}/gate_lower_bound": gate.lower_bound, f"{stage.id}/gate_success": gate.success_rate})
+    _audit(ctx, audit, audit.gate_body(attempt=prog.attempts, stage_episodes=prog.episodes, gate=dataclasses.asdict(gate), parameters=ckpt.tree_digest(state.actor)))
     print(f"[{stage.id}] gate attempt {prog.attempts} after {prog.episodes:,} episodes: {gate.summary()}", flush=True)
     return gate
 
@@ -354,6 +392,56 @@ def _last_good(out: Path) -> str:
 def _devices(config: PPOConfig) -> list | None:
     devices = jax.local_devices()
     return devices if len(devices) > 1 and config.num_worlds % len(devices) == 0 else None
+
+
+# -- audit records and reward weights -------------------------------------------------------------
+
+
+def _stage_audit(ctx: RunContext, stage: Stage, built: StageEnv, config: PPOConfig) -> StageAudit:
+    return StageAudit(
+        stage=stage.id, audit_every=stage.audit_every, curriculum_sha256=ctx.run["curriculum_sha256"],
+        registry_digest=built.env.reward_program.registry_digest, scenario_digest=built.scenario_digest,
+        env_params_digest=ckpt.tree_digest(built.params), learner=config.model_dump(mode="json"),
+    )
+
+
+def _audit(ctx: RunContext, audit: StageAudit, body: dict) -> None:
+    """One record, signed at once: a checkpoint per record keeps the unsigned tail at zero (a
+    chunk takes seconds; a signature, microseconds)."""
+    assert ctx.audit is not None
+    ctx.audit.append(body)
+    ctx.audit.checkpoint()
+    audit.records += 1
+
+
+def _apply_reweight(ctx: RunContext, stage: Stage, prog: StageProgress, change: Reweight, state: LearnerState, env_params, audit: StageAudit):
+    """New weights into the batched env state (W, T) and the evaluator's parameters: same shapes
+    and dtypes, so neither the chunk nor the evaluator recompiles."""
+    where = f"[{stage.id}] chunk {prog.chunk}"
+    if change.kind == "invalid":
+        print(f"warning: {where}: the reward registry no longer loads; keeping the old weights: {change.message}", flush=True)
+        record = {"kind": "reward_weights_rejected", "stage": stage.id, "chunk": prog.chunk, "reason": change.message}
+    elif change.kind == "structure":
+        print(f"{where}: {change.message}", flush=True)
+        record = {"kind": "reward_structure_changed", "stage": stage.id, "chunk": prog.chunk, "registry_sha256": change.program.registry_digest, "note": change.message}
+    else:
+        old = state.env.params.reward_weights
+        new = _like(jnp.broadcast_to(jnp.asarray(change.weights, old.dtype), old.shape), old)
+        state = replace(state, env=replace(state.env, params=replace(state.env.params, reward_weights=new)))
+        env_params = replace(env_params, reward_weights=jnp.asarray(change.weights, env_params.reward_weights.dtype))
+        audit.registry_digest = change.program.registry_digest
+        audit.env_params_digest = ckpt.tree_digest(env_params)
+        record = {"kind": "reward_weights", "stage": stage.id, "chunk": prog.chunk, "changes": change.changes, "registry_sha256": change.program.registry_digest}
+        print(f"{where}: reward weights re-read from {ctx.registry_path}: {change.changes or 'no weight changed'}", flush=True)
+    ctx.log.write(record, ctx.tb_step, {})
+    _audit(ctx, audit, plain(record))
+    return state, env_params
+
+
+def _like(new: jax.Array, old: jax.Array) -> jax.Array:
+    """``new`` placed as ``old`` is: jit's cache keys on sharding and on whether an argument is
+    committed to its devices, so a mismatch in either would recompile the chunk."""
+    return jax.device_put(new, old.sharding) if old.committed else new
 
 
 # -- checkpoints --------------------------------------------------------------------------------

@@ -1,8 +1,9 @@
 """The curriculum file: stages, their budgets, gates and overrides, validated with pydantic.
 
-A stage names a registered env id (or, once scenario files exist, a scenario), an episode
-budget, the gate (``success_threshold`` over ``eval_episodes`` seeded episodes), where its
-parameters start (``init_from``), overrides of learner hyperparameters and env parameters,
+A stage names a registered env id or a scenario file (``*.yaml``, relative to the curriculum
+file's folder, else the working directory), an episode budget, the gate (``success_threshold`` over ``eval_episodes`` seeded episodes), where its
+parameters start (``init_from``), reward weights on top of the family profile (``rewards``:
+term -> weight, null for the registry's default), overrides of learner hyperparameters and env parameters,
 whether release needs the council (``bft_council``) and how many episodes go in one audit record
 (``audit_every``; the brochure's ``sigil_per_episode`` is accepted as an alias).
 """
@@ -36,6 +37,7 @@ class Stage(pydantic.BaseModel):
     extra_episodes: int | None = pydantic.Field(None, ge=0, description="budget after a failed gate; default half of episodes")
     init_from: str | None = None
     overrides: StageOverrides = StageOverrides()
+    rewards: dict[str, float | None] = {}  # term -> weight over the family profile (null: the registry's default)
     bft_council: Literal["required", "optional", "none"] = "none"
     audit_every: int = pydantic.Field(100, gt=0, alias="sigil_per_episode", description="episodes per audit record")
     description: str = ""

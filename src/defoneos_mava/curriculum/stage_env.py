@@ -1,4 +1,6 @@
-"""A stage's env: the registered id (a built-in scenario) with the stage's env overrides.
+"""A stage's env: a registered id (a built-in scenario) or a scenario file, its reward
+weights over the run's registry (the family profile, then the stage's ``rewards``), and the
+stage's env overrides on top.
 
 Override keys are ``EnvParams`` fields (``wind_max``, ``comms_dropout``, ...), ``sensors.<f>``
 for the sensor model, ``task.<f>`` for the family's own parameters, and ``team_size`` /
@@ -15,9 +17,11 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from ..envs import reward_binding
 from ..envs.core import EnvParams, SwarmEnv
 from ..envs.registry import make
 from ..errors import UserError
+from ..scenario.build import build_env, load_scenario
 from ..struct import replace
 
 _STRUCTURAL = {"sensors", "task", "team_mask", "adversary_mask"}
@@ -61,9 +65,50 @@ def apply_env_overrides(params: EnvParams, overrides: dict[str, Any], file: Path
     return params
 
 
-def build_stage_env(env_id: str, overrides: dict[str, Any], file: Path) -> tuple[SwarmEnv, EnvParams]:
+SCENARIO_SUFFIXES = (".yaml", ".yml")
+
+
+@dataclasses.dataclass(frozen=True)
+class StageEnv:
+    env: SwarmEnv
+    params: EnvParams
+    scenario_path: Path | None = None  # the scenario file, when the stage names one
+    scenario_digest: str | None = None  # its sha256 (audit records cite it)
+
+
+def names_scenario_file(env: str) -> bool:
+    return env.endswith(SCENARIO_SUFFIXES)
+
+
+def resolve_scenario(env: str, curriculum_file: Path) -> Path:
+    """A scenario path relative to the curriculum file's folder, else to the working directory
+    (so ``scenarios/scn-006-....yaml`` works from the repository root)."""
+    given = Path(env)
+    candidates = [given] if given.is_absolute() else [Path(curriculum_file).parent / given, Path.cwd() / given]
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise UserError(
+        f"scenario file {env!r} not found (looked in {', '.join(str(c) for c in candidates)})",
+        file=curriculum_file, field="env", fix="give the path relative to the curriculum file's folder or the working directory, or a registered env id",
+    )
+
+
+def build_stage_env(
+    env_name: str, overrides: dict[str, Any], file: Path, *, registry_path: str | Path | None = None, rewards: dict[str, float | None] | None = None,
+) -> StageEnv:
+    """The stage's env and parameters. ``registry_path`` is the run's reward registry (default:
+    the project's); ``rewards`` (term -> weight, None for the registry default) goes on top of
+    the family profile (and, for a scenario, of the scenario's own ``rewards``)."""
+    if names_scenario_file(env_name):
+        loaded = load_scenario(resolve_scenario(env_name, file))
+        env, params = build_env(loaded, registry_path, rewards)
+        return StageEnv(env, apply_env_overrides(params, overrides, file), loaded.path, loaded.digest)
     try:
-        env, params = make(env_id)
+        env, params = make(env_name)
     except UserError as err:
-        raise UserError(err.message, file=file, field="env", fix=err.fix) from None
-    return env, apply_env_overrides(params, overrides, file)
+        raise UserError(err.message, file=file, field="env", fix=f"{err.fix}, or a scenario file (*.yaml)") from None
+    env = dataclasses.replace(env, rewards=reward_binding.program_for(env.task, registry_path))
+    weights = env.reward_program.weights(rewards, file=file, field="rewards")
+    params = replace(params, reward_weights=jnp.asarray(weights, jnp.float32))
+    return StageEnv(env, apply_env_overrides(params, overrides, file))
