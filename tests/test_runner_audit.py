@@ -165,3 +165,22 @@ def test_run_audits_every_chunk_reweights_without_recompile_and_resumes_the_chai
     resumed = verify_log(out, require_closed=True)
     assert resumed.size > before and len(list_segments(out / "audit")) == 2
     assert resumed.key_id == log.key_id
+
+
+def test_audit_key_choice(tmp_path, capsys):
+    from defoneos_mava.audit import generate_key_files, key_id
+    from defoneos_mava.curriculum.audit_trail import signing_key
+
+    given = generate_key_files(tmp_path / "mine")
+    run_dir = tmp_path / "run"
+    assert key_id(signing_key(run_dir, given.private_key, resume=False).public_key()) == given.key_id
+    assert not (run_dir / "audit" / "keys").exists()  # a given key leaves no run-local one
+    local = signing_key(run_dir, None, resume=False)
+    assert key_id(local.public_key()) in capsys.readouterr().out  # the key id, printed once
+    again = signing_key(run_dir, None, resume=True)
+    assert key_id(again.public_key()) == key_id(local.public_key()) and capsys.readouterr().out == ""
+    other = tmp_path / "other"
+    (other / "audit").mkdir(parents=True)
+    (other / "audit" / "segment-0000.mcap").write_bytes(b"")
+    with pytest.raises(UserError, match="--audit-key"):
+        signing_key(other, None, resume=True)

@@ -19,6 +19,9 @@ from ..errors import UserError
 from ..rewards.registry import RewardProgram
 
 
+MISSING = (-1, -1)  # the signature of a file that cannot be read
+
+
 def file_signature(path: Path) -> tuple[int, int]:
     st = path.stat()
     return st.st_mtime_ns, st.st_size
@@ -52,11 +55,15 @@ class RegistryWatcher:
     def poll(self) -> Reweight | None:
         try:
             signature = file_signature(self.path)
-        except OSError as err:
-            return self._seen(None, Reweight("invalid", message=f"{self.path}: {err.strerror}"))
+        except OSError as err:  # e.g. mid-way through an editor's save; reported once, not every chunk
+            signature, problem = MISSING, Reweight("invalid", message=f"{self.path}: {err.strerror}")
+        else:
+            problem = None
         if signature == self.signature:
             return None
         self.signature = signature
+        if problem is not None:
+            return problem
         try:
             program = reward_binding.program_for(self.task, self.path)
             weights = program.weights(self.overrides, field="rewards")
@@ -67,10 +74,3 @@ class RegistryWatcher:
         changes = {n: [float(a), float(b)] for n, a, b in zip(program.names, self.weights, weights) if a != b}
         self.program, self.weights = program, weights
         return Reweight("weights", weights=weights, changes=changes, program=program)
-
-    def _seen(self, signature, result: Reweight) -> Reweight | None:
-        # A missing file is reported once, not every chunk.
-        if self.signature == (-1, -1):
-            return None
-        self.signature = (-1, -1)
-        return result
