@@ -16,7 +16,6 @@ from defoneos_mava.audit.segment import list_segments
 from defoneos_mava.curriculum.reweight import RegistryWatcher
 from defoneos_mava.curriculum.runner import RunOptions, StageFailed, run
 from defoneos_mava.curriculum.stage_env import build_stage_env
-from defoneos_mava.envs import reward_binding
 from defoneos_mava.errors import UserError
 from defoneos_mava.learn import checkpoint as ckpt
 

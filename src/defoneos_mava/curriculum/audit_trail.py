@@ -15,7 +15,6 @@ recorded, again; a ``resume`` record marks where.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 from pathlib import Path
 from typing import Any
@@ -75,10 +74,6 @@ def plain(value: Any) -> Any:
         f = float(value)
         return f if math.isfinite(f) else repr(f)
     return value
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 @dataclasses.dataclass

@@ -192,6 +192,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
 
     if resume_doc is not None:
         state, pool, prog = _restore(ctx, learner, resume_doc)
+        state = _weights_from_file(stage, state, env_params)
         note = resume_doc["note"]
     else:
         state = learner.init(jax.random.fold_in(stage_key, 0))
@@ -436,6 +437,17 @@ def _apply_reweight(ctx: RunContext, stage: Stage, prog: StageProgress, change: 
     ctx.log.write(record, ctx.tb_step, {})
     _audit(ctx, audit, plain(record))
     return state, env_params
+
+
+def _weights_from_file(stage: Stage, state: LearnerState, env_params) -> LearnerState:
+    """A resumed stage flies the registry as it is now: if the file changed while the run was
+    down, the checkpoint's weights give way to the file's (the audit records' digests say so)."""
+    old = state.env.params.reward_weights
+    if np.array_equal(np.asarray(old[0]), np.asarray(env_params.reward_weights)):
+        return state
+    print(f"[{stage.id}] resume: the reward registry changed since the checkpoint; training on its current weights", flush=True)
+    new = _like(jnp.broadcast_to(env_params.reward_weights.astype(old.dtype), old.shape), old)
+    return replace(state, env=replace(state.env, params=replace(state.env.params, reward_weights=new)))
 
 
 def _like(new: jax.Array, old: jax.Array) -> jax.Array:
