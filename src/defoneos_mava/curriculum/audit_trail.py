@@ -110,5 +110,7 @@ class StageAudit:
             "digests": self.digests(parameters), "environment": self.environment, "learner": self.learner,
         })
 
-    def gate_body(self, *, attempt: int, stage_episodes: int, gate: dict, parameters: str) -> dict:
-        return plain({"kind": "gate", "stage": self.stage, "attempt": attempt, "stage_episodes": stage_episodes, "gate": gate, "digests": self.digests(parameters)})
+    def gate_body(self, *, attempt: int, stage_episodes: int, gate: dict, parameters: str, replay: dict) -> dict:
+        """A gate attempt: its verdict, and per evaluation episode its return, success, length and
+        trajectory digest, with what ``python -m defoneos_mava.replay`` needs to fly it again."""
+        return plain({"kind": "gate", "stage": self.stage, "attempt": attempt, "stage_episodes": stage_episodes, "gate": gate, "digests": self.digests(parameters), "replay": replay})

@@ -42,6 +42,7 @@ from ..audit import AuditLog
 from ..errors import UserError
 from ..learn import checkpoint as ckpt
 from ..learn import networks as nets
+from ..audit import digest as trajectory
 from ..learn.mappo import Learner, LearnerState, PPOConfig, ValueNorm, make_evaluator, make_learner
 from ..learn.selfplay import SnapshotPool
 from ..rewards.registry import default_registry_path
@@ -184,7 +185,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
     config = _learner_config(opts.preset, stage, file)
     learner = make_learner(config, env, env_params, devices=_devices(config))
     stage_key = jax.random.fold_in(jax.random.PRNGKey(ctx.seed), [s.id for s in ctx.curriculum.stages].index(stage.id))
-    evaluate = make_evaluator(env, env_params, stage.eval_episodes)
+    evaluate = make_evaluator(env, env_params, stage.eval_episodes, digests=True)
     audit = _stage_audit(ctx, stage, built, config)
     watcher = RegistryWatcher.start(ctx.registry_path, env.task, env.reward_program, stage.rewards, np.asarray(env_params.reward_weights))
     agents = int(np.sum(np.asarray(env_params.team_mask)))
@@ -249,7 +250,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
                 _save_in_stage(ctx, index, learner, state, pool, prog, note)
 
     assert gate is not None
-    ckpt.save(opts.output / "stages" / f"{stage.id}.npz", {"actor": state.actor, "critic": state.critic, "value_norm": state.value_norm}, {"stage": stage.id, "gate": dataclasses.asdict(gate), "bft_council": stage.bft_council})
+    ckpt.save(opts.output / "stages" / f"{stage.id}.npz", _networks(state), {"stage": stage.id, "gate": dataclasses.asdict(gate), "bft_council": stage.bft_council})
     steps = prog.world_steps * agents
     return {
         "id": stage.id, "env": stage.env, "passed": gate.passed, "episodes": prog.episodes, "world_steps": prog.world_steps,
@@ -275,22 +276,59 @@ def _gate_due(prog: StageProgress, stage: Stage, config: PPOConfig) -> bool:
     return prog.window_episodes >= window and prog.window_successes >= GATE_TRIGGER * stage.success_threshold * prog.window_episodes
 
 
+def gate_key(seed: int, stage_index: int, attempt: int) -> jax.Array:
+    """Gate attempt ``attempt`` (0-based) of the curriculum's stage ``stage_index``: its episode
+    i starts from ``fold_in(gate_key(...), i)``. Replay rebuilds episodes from these inputs."""
+    stage_key = jax.random.fold_in(jax.random.PRNGKey(seed), stage_index)
+    return jax.random.fold_in(jax.random.fold_in(stage_key, 1), attempt)
+
+
+def gate_actor_file(run_dir: Path, stage_id: str, attempt: int) -> Path:
+    """Where the actor a gate attempt flew is kept (1-based attempt), so replay can fly it again."""
+    return run_dir / "gates" / stage_id / f"attempt-{attempt}.npz"
+
+
 def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, env_params, state: LearnerState, stage_key: jax.Array, agents: int, audit: StageAudit) -> GateResult:
     t0 = time.perf_counter()
-    key = jax.random.fold_in(jax.random.fold_in(stage_key, 1), prog.attempts)
-    final = jax.device_get(evaluate(state.actor, key, env_params))  # env_params: with any re-read reward weights
+    stage_index = [s.id for s in ctx.curriculum.stages].index(stage.id)
+    key = gate_key(ctx.seed, stage_index, prog.attempts)
+    ev = jax.device_get(evaluate(state.actor, key, env_params))  # env_params: with any re-read reward weights
+    final = ev.final
     gate = judge(
         final.success, final.metrics["return"], np.asarray(final.step) * TICK_S, final.metrics["hard_stops"], final.metrics["crashes"],
         threshold=stage.success_threshold, agents=agents,
     )
+    attempt_key = prog.attempts
     prog.attempts += 1
     prog.window_episodes = prog.window_successes = 0
+    actor_file = gate_actor_file(ctx.options.output, stage.id, prog.attempts)
+    # Saved like a stage file (networks and document), so the same loaders read it.
+    networks_digest = ckpt.save(actor_file, _networks(state), {"stage": stage.id, "attempt": prog.attempts, "bft_council": stage.bft_council})
     prog.wall_s += time.perf_counter() - t0
     record = {"kind": "gate", "stage": stage.id, "attempt": prog.attempts, "stage_episodes": prog.episodes, **dataclasses.asdict(gate)}
     ctx.log.write(record, ctx.tb_step, {f"{stage.id}/gate_lower_bound": gate.lower_bound, f"{stage.id}/gate_success": gate.success_rate})
-    _audit(ctx, audit, audit.gate_body(attempt=prog.attempts, stage_episodes=prog.episodes, gate=dataclasses.asdict(gate), parameters=ckpt.tree_digest(state.actor)))
+    replay = {
+        "key": {"seed": ctx.seed, "stage_index": stage_index, "attempt": attempt_key},
+        "rule": "episode i: fold_in(fold_in(fold_in(fold_in(PRNGKey(seed), stage_index), 1), attempt), i)",
+        "actor_file": str(actor_file.relative_to(ctx.options.output)), "actor_file_sha256": _file_sha256(actor_file),
+        "networks_digest": networks_digest, "reward_weights": np.asarray(env_params.reward_weights).tolist(),
+        "episodes": [
+            {"i": i, "return": float(final.metrics["return"][i]), "success": bool(final.success[i]), "ticks": int(final.step[i]), "digest": d}
+            for i, d in enumerate(trajectory.digest_hex(ev.digests))
+        ],
+    }
+    _audit(ctx, audit, audit.gate_body(attempt=prog.attempts, stage_episodes=prog.episodes, gate=dataclasses.asdict(gate), parameters=ckpt.tree_digest(state.actor), replay=replay))
     print(f"[{stage.id}] gate attempt {prog.attempts} after {prog.episodes:,} episodes: {gate.summary()}", flush=True)
     return gate
+
+
+def _networks(state: LearnerState) -> dict:
+    """What a stage file (and a gate attempt's file) holds: the networks, not the optimiser."""
+    return {"actor": state.actor, "critic": state.critic, "value_norm": state.value_norm}
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _log_chunk(ctx: RunContext, stage: Stage, prog: StageProgress, m: dict, seconds: float, learner: Learner, agents: int) -> float:
@@ -500,6 +538,7 @@ def _run_identity(options: RunOptions, curriculum: Curriculum, stages: list[Stag
         "preset": options.preset,
         "seed": seed,
         "from_run": str(options.from_run) if options.from_run else None,
+        "rewards": str(options.rewards or default_registry_path()),
         "device": f"{jax.device_count()} x {device.device_kind} ({device.platform})",
         "jax": jax.__version__,
     }

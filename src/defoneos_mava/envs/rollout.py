@@ -4,6 +4,7 @@ its episode to the end, then holds its final state."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -25,16 +26,26 @@ def run_episode(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array
     """One episode of at most ``ticks`` steps (pass ``int(params.episode_ticks)``). Step t's
     policy key is ``fold_in(policy_key, t)``. The loop stops when the episode ends (under vmap,
     when every world's has; a finished world holds its final state meanwhile)."""
+    return run_episode_traced(env, params, policy, key, ticks, lambda acc, s: acc, ())[0]
+
+
+def run_episode_traced(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, ticks: int, fold: Callable[[Any, EnvState], Any], init: Any) -> tuple[EnvState, Any]:
+    """``run_episode``, also folding every state of the episode (the first one included) into
+    an accumulator: ``acc = fold(acc, state)`` (a trajectory digest, say). A finished world's
+    accumulator stops changing with its state."""
     k_reset, k_policy = jax.random.split(key)
     state = env.reset(k_reset, params)
 
-    def running(s: EnvState) -> jax.Array:
+    def running(carry: tuple[EnvState, Any]) -> jax.Array:
+        s = carry[0]
         return ~(s.done | s.truncated) & (s.step < ticks)
 
-    def body(s: EnvState) -> EnvState:
-        return env.step(s, policy(s, jax.random.fold_in(k_policy, s.step)))
+    def body(carry: tuple[EnvState, Any]) -> tuple[EnvState, Any]:
+        s, acc = carry
+        nxt = env.step(s, policy(s, jax.random.fold_in(k_policy, s.step)))
+        return nxt, fold(acc, nxt)
 
-    return jax.lax.while_loop(running, body, state)
+    return jax.lax.while_loop(running, body, (state, fold(init, state)))
 
 
 def run_episodes(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, episodes: int) -> EnvState:

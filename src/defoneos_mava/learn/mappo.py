@@ -26,7 +26,8 @@ import pydantic
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..envs.core import AutoReset, EnvParams, EnvState, SwarmEnv
-from ..envs.rollout import run_episode
+from ..audit import digest as trajectory
+from ..envs.rollout import run_episode, run_episode_traced
 from ..struct import pytree_dataclass, replace
 from . import distribution as dist
 from . import networks as nets
@@ -358,23 +359,41 @@ def episode_totals(info: dict, pool: int, num_worlds: int) -> dict:
     return out
 
 
-def make_evaluator(env: SwarmEnv, params: EnvParams, episodes: int) -> Callable[..., EnvState]:
+@pytree_dataclass
+class Evaluation:
+    final: EnvState  # (E, ...) each episode's final state
+    digests: jax.Array  # (E, 2) uint32: each episode's trajectory digest (audit.digest)
+
+
+def trajectory_fold(digest: jax.Array, state: EnvState) -> jax.Array:
+    """One world's running trajectory digest (2,): every drone's full physical state and the
+    team's rewards, bit for bit, folded in at every step."""
+    tree = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], (state.sim, state.reward, state.step))
+    return trajectory.mix(digest[None], tree)[0]
+
+
+def make_evaluator(env: SwarmEnv, params: EnvParams, episodes: int, *, digests: bool = False) -> Callable[..., Any]:
     """``evaluate(actor, key, params=None)``: final states of ``episodes`` deterministic-policy
     episodes, one jitted call (``params`` defaults to the stage's; new values of the same shape,
-    such as re-read reward weights, do not recompile). Episode i starts from ``fold_in(key, i)``,
-    so any one can be replayed alone; red (if any) flies its scripted policy, a fixed yardstick
-    across snapshots."""
+    such as re-read reward weights, do not recompile); with ``digests``, an ``Evaluation`` that
+    also holds each episode's trajectory digest. Episode i starts from ``fold_in(key, i)``, so any
+    one can be replayed; red (if any) flies its scripted policy, a fixed yardstick across
+    snapshots."""
     ticks = int(params.episode_ticks)
 
-    def one(actor: dict, key: jax.Array, p: EnvParams) -> EnvState:
-        return run_episode(env, p, lambda s, k: policy_mode(actor, s.obs.agents_view), key, ticks)
+    def one(actor: dict, key: jax.Array, p: EnvParams) -> tuple[EnvState, jax.Array]:
+        policy = lambda s, k: policy_mode(actor, s.obs.agents_view)
+        if not digests:
+            return run_episode(env, p, policy, key, ticks), jnp.zeros((2,), jnp.uint32)
+        return run_episode_traced(env, p, policy, key, ticks, trajectory_fold, trajectory.init_digest(1)[0])
 
     @jax.jit
-    def run(actor: dict, key: jax.Array, p: EnvParams) -> EnvState:
+    def run(actor: dict, key: jax.Array, p: EnvParams) -> tuple[EnvState, jax.Array]:
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(episodes))
         return jax.vmap(one, in_axes=(None, 0, None))(actor, keys, p)
 
-    def evaluate(actor: dict, key: jax.Array, p: EnvParams | None = None) -> EnvState:
-        return run(actor, key, params if p is None else p)
+    def evaluate(actor: dict, key: jax.Array, p: EnvParams | None = None) -> Any:
+        final, d = run(actor, key, params if p is None else p)
+        return Evaluation(final, d) if digests else final
 
     return evaluate

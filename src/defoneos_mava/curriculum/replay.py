@@ -1,0 +1,124 @@
+"""Replay from the audit log: fly a gate episode again and compare its trajectory digest.
+
+Every gate attempt's record holds, per evaluation episode, its return, success, length and
+trajectory digest (``learn.mappo.trajectory_fold``: every drone's full physical state and the
+rewards, bit for bit, at every step), the key rule's inputs, the reward weights in force and the
+file of the actor it flew (``RUN/gates/<stage>/attempt-<k>.npz``, its SHA-256 in the record).
+Replay verifies the log, rebuilds the stage's env from the run's curriculum, checks the actor
+file against the record, re-runs the attempt's evaluation batch (the same compiled program) and
+compares episode N's digest: equal on the same software stack and device kind, bit for bit.
+
+``alone=True`` also re-simulates episode N by itself. XLA may fuse a batch of one differently,
+so on some devices the lone run's floats differ in the last bits; it is reported, not required.
+Training episodes are not replayed one by one: the stochastic policy changes at every update
+inside an episode. Training replays as a whole, from the seed, to the parameter digests the
+training records hold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from ..audit import digest as trajectory
+from ..audit import verify_log
+from ..errors import UserError
+from ..learn import checkpoint as ckpt
+from ..learn.mappo import make_evaluator
+from ..struct import replace
+from .schema import load_curriculum
+from .stage_env import build_stage_env
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayResult:
+    stage: str
+    attempt: int
+    episode: int
+    recorded: str
+    replayed: str
+    alone: str | None
+    recorded_return: float
+    replayed_return: float
+
+    @property
+    def matches(self) -> bool:
+        return self.recorded == self.replayed
+
+
+def gate_records(run_dir: Path, public_key=None) -> list[dict]:
+    """The gate records of a verified audit log, in order."""
+    found: list[dict] = []
+    verify_log(run_dir, public_key=public_key, on_record=lambda r: found.append(r.body) if r.body.get("kind") == "gate" else None)
+    return found
+
+
+def pick(records: list[dict], stage: str | None, attempt: int | None, run_dir: Path) -> dict:
+    if not records:
+        raise UserError("the audit log holds no gate records", file=run_dir / "audit", fix="replay a run that reached a gate")
+    stage = stage or records[-1]["stage"]
+    mine = [r for r in records if r["stage"] == stage]
+    if not mine:
+        raise UserError(f"no gate records for stage {stage!r}", file=run_dir / "audit", field="--stage", fix=f"use one of {sorted({r['stage'] for r in records})}")
+    if attempt is None:
+        return mine[-1]
+    for r in mine:
+        if r["attempt"] == attempt:
+            return r
+    raise UserError(f"stage {stage} has no gate attempt {attempt}", field="--attempt", fix=f"use one of {[r['attempt'] for r in mine]}")
+
+
+def replay_episode(run_dir: Path, episode: int, *, stage: str | None = None, attempt: int | None = None, alone: bool = False, public_key=None) -> ReplayResult:
+    record = pick(gate_records(run_dir, public_key), stage, attempt, run_dir)
+    info = record["replay"]
+    episodes = info["episodes"]
+    if not 0 <= episode < len(episodes):
+        raise UserError(f"gate attempt {record['attempt']} of {record['stage']} has episodes 0 to {len(episodes) - 1}", field="--episode")
+    run = json.loads((run_dir / "run.json").read_text())
+    curriculum_file = Path(run["curriculum"])
+    if not curriculum_file.exists() or hashlib.sha256(curriculum_file.read_bytes()).hexdigest() != run["curriculum_sha256"]:
+        raise UserError("the run's curriculum file is missing or changed since the run", file=curriculum_file, fix="restore the file the run used (its SHA-256 is in run.json)")
+    curriculum = load_curriculum(curriculum_file)
+    spec = curriculum.stage(record["stage"])
+    built = build_stage_env(spec.env, spec.overrides.env, curriculum_file, registry_path=run.get("rewards"), rewards=spec.rewards)
+    weights = jnp.asarray(info["reward_weights"], jnp.float32)
+    if weights.shape != built.params.reward_weights.shape:
+        raise UserError("the reward registry's terms differ from the run's", file=run.get("rewards"), fix="replay with the registry file the run used")
+    params = replace(built.params, reward_weights=weights)
+    actor_file = run_dir / info["actor_file"]
+    if not actor_file.exists() or hashlib.sha256(actor_file.read_bytes()).hexdigest() != info["actor_file_sha256"]:
+        raise UserError("the gate attempt's actor file is missing or differs from the audited one", file=actor_file, fix="restore the run folder's gates/ files")
+    from .runner import gate_key, stage_file_template
+
+    networks, _ = ckpt.load(actor_file, stage_file_template(actor_file))
+    actor = jax.tree_util.tree_map(jnp.asarray, networks["actor"])
+    key = gate_key(info["key"]["seed"], info["key"]["stage_index"], info["key"]["attempt"])
+    ev = jax.device_get(make_evaluator(built.env, params, len(episodes), digests=True)(actor, key))
+    replayed = trajectory.digest_hex(ev.digests)[episode]
+    lone = None
+    if alone:
+        # Episode i of the batch starts from fold_in(key, i); a batch of one from fold_in(k, 0).
+        lone_key = jax.random.fold_in(key, episode)
+        lone = trajectory.digest_hex(jax.device_get(_alone(built.env, params, actor, lone_key)))[0]
+    return ReplayResult(
+        stage=record["stage"], attempt=record["attempt"], episode=episode, recorded=episodes[episode]["digest"], replayed=replayed,
+        alone=lone, recorded_return=episodes[episode]["return"], replayed_return=float(ev.final.metrics["return"][episode]),
+    )
+
+
+def _alone(env, params, actor, episode_key: jax.Array) -> jax.Array:
+    """Episode ``episode_key`` by itself (no batch), its digest as (1, 2)."""
+    from ..envs.rollout import run_episode_traced
+    from ..learn.mappo import policy_mode, trajectory_fold
+
+    @jax.jit
+    def run(key: jax.Array) -> jax.Array:
+        _, d = run_episode_traced(env, params, lambda s, k: policy_mode(actor, s.obs.agents_view), key, int(params.episode_ticks), trajectory_fold, trajectory.init_digest(1)[0])
+        return d[None]
+
+    return run(episode_key)

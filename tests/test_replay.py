@@ -1,0 +1,94 @@
+"""Replay from the audit log: gate episodes of every stage of a run fly again to the recorded
+trajectory digests; a tampered actor file or a bad episode index is refused."""
+
+from __future__ import annotations
+
+import random
+import shutil
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from defoneos_mava.curriculum.replay import gate_records, replay_episode
+from defoneos_mava.curriculum.runner import RunOptions, StageFailed, run
+from defoneos_mava.errors import UserError
+
+TINY = "{num_worlds: 8, rollout_len: 10, updates_per_chunk: 2, epochs: 1, minibatches: 2, actor_hidden: [32, 32], critic_hidden: [32, 32]}"
+
+
+def _curriculum(tmp: Path, stages: list[tuple[str, str]]) -> Path:
+    body = "name: replay-test\nseed: 3\nstages:\n"
+    for i, (sid, env) in enumerate(stages):
+        body += textwrap.indent(textwrap.dedent(f"""
+            - id: {sid}
+              env: {env}
+              episodes: 16
+              extra_episodes: 0
+              success_threshold: 1.0
+              eval_episodes: 12
+              init_from: {stages[i - 1][0] if i else 'null'}
+              overrides:
+                learner: {TINY}
+                env: {{episode_ticks: 60}}
+        """), "  ")
+    path = tmp / "cur.yaml"
+    path.write_text(body)
+    return path
+
+
+@pytest.fixture(scope="module")
+def two_stage_run(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("replay")
+    cur = _curriculum(tmp, [("s1", "hover-v0"), ("s2", "waypoint-v0")])
+    out = tmp / "run"
+    with pytest.raises(StageFailed):  # threshold 1.0 with a tiny budget: s1 fails its gate, by design
+        run(RunOptions(curriculum=cur, output=out, progress=False, stages="s1"))
+    # The second stage starts from the first's networks even though s1 failed its gate.
+    shutil.copy(out / "stages" / "s1.npz", tmp / "s1.npz")
+    out2 = tmp / "run2"
+    (out2 / "stages").mkdir(parents=True)
+    shutil.copy(tmp / "s1.npz", out2 / "stages" / "s1.npz")
+    with pytest.raises(StageFailed):
+        run(RunOptions(curriculum=cur, output=tmp / "run3", progress=False, stages="s2", from_run=out2))
+    return tmp
+
+
+def test_gate_episodes_of_each_stage_replay_to_their_recorded_digests(two_stage_run):
+    rng = random.Random(0)
+    for run_dir in (two_stage_run / "run", two_stage_run / "run3"):
+        records = gate_records(run_dir)
+        assert records and all(len(r["replay"]["episodes"]) == 12 for r in records)
+        episode = rng.randrange(12)
+        result = replay_episode(run_dir, episode)
+        assert result.matches, result
+        assert result.replayed_return == pytest.approx(result.recorded_return, abs=0.0)
+        digests = {e["digest"] for e in records[-1]["replay"]["episodes"]}
+        assert len(digests) == 12  # different seeds, different trajectories
+
+
+def test_replay_refuses_a_tampered_actor_file_and_a_bad_index(two_stage_run, tmp_path):
+    copy = tmp_path / "run"
+    shutil.copytree(two_stage_run / "run", copy)
+    with pytest.raises(UserError, match="episodes 0 to 11"):
+        replay_episode(copy, 12)
+    record = gate_records(copy)[-1]
+    actor = copy / record["replay"]["actor_file"]
+    data = bytearray(actor.read_bytes())
+    data[-20] ^= 0xFF
+    actor.write_bytes(bytes(data))
+    with pytest.raises(UserError, match="differs from the audited one"):
+        replay_episode(copy, 0)
+
+
+def test_replay_cli_exit_codes(two_stage_run, capsys):
+    from defoneos_mava.replay import main
+
+    with pytest.raises(SystemExit) as done:
+        main([str(two_stage_run / "run"), "--episode", "5", "--alone"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("MATCH: s1 gate attempt 1 episode 5") and "alone:" in out
+    with pytest.raises(SystemExit) as done:
+        main([str(two_stage_run / "nope"), "--episode", "0"])
+    assert done.value.code == 2
