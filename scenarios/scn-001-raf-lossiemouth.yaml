@@ -18,7 +18,7 @@ task:
   family: patrol
 blue_force:
   composition: 4x_Strix_interceptor
-  spawn: {formation: line, centre: {lat: 57.7052, lon: -3.3392, alt_m: 20}, spacing_m: 8}
+  # no spawn: the family places the drones (along its route, over its area)
   rules_of_engagement: observe_only
 environment:
   wind: {speed_ms: 6, gust_ms: 1}

@@ -18,7 +18,7 @@ task:
   family: patrol
 blue_force:
   composition: 6x_Strix_interceptor
-  spawn: {formation: line, centre: {lat: 50.7990, lon: -1.1090, alt_m: 20}, spacing_m: 8}
+  # no spawn: the family places the drones (along its route, over its area)
   rules_of_engagement: observe_only
 environment:
   wind: {speed_ms: 7, gust_ms: 1.5}

@@ -20,7 +20,7 @@ task:
   params: {retask_s: 1000000.0}  # one area: no re-tasking in this scenario
 blue_force:
   composition: 8x_Strix_interceptor
-  spawn: {formation: grid, centre: {lat: 53.9590, lon: -1.0815, alt_m: 15}, spacing_m: 8}
+  # no spawn: the family places the drones (along its route, over its area)
   rules_of_engagement: observe_only
 environment:
   wind: {speed_ms: 6, gust_ms: 1.5}

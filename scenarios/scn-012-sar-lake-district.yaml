@@ -20,7 +20,7 @@ task:
   params: {retask_s: 0.0, retask_offset: [0.0, 0.0]}
 blue_force:
   composition: 4x_Strix_interceptor+2x_ir
-  spawn: {formation: line, centre: {lat: 54.5270, lon: -3.0160, alt_m: 15}, spacing_m: 8}
+  # no spawn: the family places the drones (along its route, over its area)
   rules_of_engagement: observe_only
 environment:
   wind: {speed_ms: 9, gust_ms: 2.5}
