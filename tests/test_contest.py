@@ -168,8 +168,10 @@ def test_a_blue_crash_in_play_loses():
 def test_signals_keep_their_structure_between_reset_and_step():
     state = RESET(jax.random.PRNGKey(0), STAGE)
     nxt = STEP(state, ZERO, ZERO)
-    assert set(state.signals) == set(nxt.signals) == {
-        "capture", "captured", "capture_progress", "identified", "roe_violation", "crashed", "alive_blue", "alive_red", "hill"
+    from defoneos_mava.envs.contest import Contest
+
+    assert set(state.signals) == set(nxt.signals) >= set(Contest.signals) == {
+        "capture", "captured", "capture_progress", "identified", "roe_violation", "decoying", "crashed", "alive_blue", "alive_red", "hill"
     }
     for k in state.signals:
         assert state.signals[k].shape == nxt.signals[k].shape and state.signals[k].dtype == nxt.signals[k].dtype, k
