@@ -153,6 +153,11 @@ def test_run_audits_every_chunk_reweights_without_recompile_and_resumes_the_chai
     audited = [b for b in bodies if b["kind"] == "reward_weights"]
     assert audited[0]["changes"] == {"hover_hold": [20.0, 35.0]} and len(audited[0]["registry_sha256"]) == 64
     assert any(b["kind"] == "gate" for b in bodies)
+    batches = [b for b in bodies if b["kind"] == "episode_batch"]
+    assert sum(b["episodes"]["count"] for b in batches) == sum(c["episodes"] for c in chunks)
+    assert all(b["episodes"]["count"] <= 25 for b in batches)  # audit_every
+    digests = [d for b in batches for d in b["episodes"]["trajectory_digest"]]
+    assert len(set(digests)) == len(digests) and all(len(d) == 16 for d in digests)
 
     results = json.loads((out / "results.json").read_text())["results"]
     assert results[0]["audit_records"] == log.size == len(bodies)

@@ -23,7 +23,8 @@ import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from ..audit import AuditLog, generate_key_files, load_signing_key
-from ..audit.fields import environment_field
+from ..audit import digest as trajectory
+from ..audit.fields import environment_field, episode_batch_record
 from ..audit.keys import PRIVATE_KEY_FILE
 from ..errors import UserError
 
@@ -104,11 +105,35 @@ class StageAudit:
             "stage_episodes": [first_episode, first_episode + episodes],  # [first, end) of the stage's training episodes
             "episodes": episodes, "successes": int(metrics["sum_success"]), "return_sum": float(metrics["sum_return"]),
             "hard_stops": int(metrics["sum_hard_stops"]), "crashes": int(metrics["sum_crashes"]),
-            # Per-episode trajectory digests (one record per audit_every episodes) are future work:
-            # the chunk's totals are recorded, and audit_every says what the stage asked for.
-            "audit_every": self.audit_every, "trajectory_digests": None,
+            # Each finished episode's trajectory digest follows in episode_batch records, audit_every
+            # episodes to a record (the chunk's last one may hold fewer).
+            "audit_every": self.audit_every,
             "digests": self.digests(parameters), "environment": self.environment, "learner": self.learner,
         })
+
+    def episode_batches(self, *, chunk: int, first_episode: int, log: dict) -> list[dict]:
+        """The chunk's finished training episodes, ``audit_every`` to a record, in the order they
+        ended (rollout step, then world): world, result and trajectory digest of each."""
+        finished = np.asarray(log["finished"])  # (K * T, W)
+        steps, worlds = np.nonzero(finished)
+        digests = trajectory.digest_hex(np.asarray(log["digest"])[steps, worlds])
+        bodies = []
+        for start in range(0, len(steps), self.audit_every):
+            part = slice(start, start + self.audit_every)
+            keys = {
+                "rule": "training episodes start from each world's AutoReset key chain (from the stage key); they replay "
+                "with the stage, from its seed, not one by one (the policy changes at every update)",
+                "stage_episode": list(range(first_episode + start, first_episode + min(start + self.audit_every, len(steps)))),
+                "world": worlds[part].tolist(), "chunk_step": steps[part].tolist(),
+            }
+            body = episode_batch_record(
+                stage=self.stage, chunk=chunk, episode_keys=keys, returns=np.asarray(log["return"])[steps[part], worlds[part]],
+                lengths=np.asarray(log["length"])[steps[part], worlds[part]], successes=np.asarray(log["success"])[steps[part], worlds[part]],
+                trajectory_digests=digests[part], digests={"curriculum": self.curriculum_sha256, "reward_registry": self.registry_digest, "env_params": self.env_params_digest},
+                environment=self.environment,
+            )
+            bodies.append(plain(body))
+        return bodies
 
     def gate_body(self, *, attempt: int, stage_episodes: int, gate: dict, parameters: str, replay: dict) -> dict:
         """A gate attempt: its verdict, and per evaluation episode its return, success, length and

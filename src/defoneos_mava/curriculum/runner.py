@@ -233,6 +233,8 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
             prog.world_steps += config.updates_per_chunk * config.rollout_len * config.num_worlds
             success = _log_chunk(ctx, stage, prog, metrics, seconds, learner, agents)
             _audit(ctx, audit, audit.chunk_body(chunk=prog.chunk, first_episode=first_episode, metrics=metrics, parameters=ckpt.tree_digest(state.actor)))
+            for body in audit.episode_batches(chunk=prog.chunk, first_episode=first_episode, log=metrics["episode_log"]):
+                _audit(ctx, audit, body)
             if opts.between_chunks is not None:
                 opts.between_chunks(stage.id, prog.chunk, learner)
             change = watcher.poll()

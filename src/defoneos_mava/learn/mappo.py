@@ -85,6 +85,7 @@ class LearnerState:
     key: jax.Array
     updates: jax.Array  # () int32, updates done in this stage
     opponents: Any  # stacked actor parameters (P, ...) in self-play stages, else None
+    digest: jax.Array  # (W, 2) uint32: each world's running digest of its current training episode
 
 
 @pytree_dataclass
@@ -100,6 +101,7 @@ class Transition:
     terminated: jax.Array  # (W,)
     truncated: jax.Array  # (W,)
     info: dict  # finished episodes' results (W,)
+    episode_digest: jax.Array  # (W, 2) the trajectory digest of an episode that ended here, else 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,6 +215,7 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             key=k_run,
             updates=jnp.int32(0),
             opponents=opponents,
+            digest=trajectory.init_digest(c.num_worlds),
         )
 
     def adopt(state: LearnerState, actor: dict, critic: dict, value_norm: ValueNorm) -> LearnerState:
@@ -222,8 +225,9 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
 
     # -- rollout -----------------------------------------------------------------------------
 
-    def rollout(state: LearnerState, key: jax.Array) -> tuple[EnvState, Transition]:
-        def env_step(envs: EnvState, k: jax.Array):
+    def rollout(state: LearnerState, key: jax.Array) -> tuple[tuple[EnvState, jax.Array], Transition]:
+        def env_step(carry: tuple[EnvState, jax.Array], k: jax.Array):
+            envs, digest = carry
             k_act, k_red = jax.random.split(k)
             view, glob = envs.obs.agents_view, envs.obs.global_state
             mean = nets.actor_mean(state.actor, actor_inputs(view, 0))
@@ -236,13 +240,19 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
                 nxt = jax.vmap(auto.step)(envs, action)
             final = denormalise(state.value_norm, normalised_value(state.critic, nxt.info["final_agents_view"], nxt.info["final_global_state"]))
             info = {k: v for k, v in nxt.info.items() if not k.startswith("final_")}
+            # The trajectory digest folds in each step's physical state, the actions taken from it
+            # and the rewards they earned; an episode's digest is complete on its last step.
+            digest = trajectory.mix(digest, (envs.sim, action, nxt.reward))
+            finished = nxt.info["episode_finished"]
             t = Transition(
                 view=view, global_state=glob, mask=envs.obs.action_mask, u=u, log_prob=log_prob, value=value, final_value=final,
                 reward=nxt.reward * c.reward_scale, terminated=nxt.done, truncated=nxt.truncated, info=info,
+                episode_digest=jnp.where(finished[:, None], digest, jnp.uint32(0)),
             )
-            return nxt, t
+            digest = jnp.where(finished[:, None], trajectory.init_digest(c.num_worlds), digest)
+            return (nxt, digest), t
 
-        return jax.lax.scan(env_step, state.env, jax.random.split(key, c.rollout_len))
+        return jax.lax.scan(env_step, (state.env, state.digest), jax.random.split(key, c.rollout_len))
 
     # -- loss --------------------------------------------------------------------------------
 
@@ -275,7 +285,7 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
 
     def update(state: LearnerState, _) -> tuple[LearnerState, dict]:
         key, k_roll, k_epochs = jax.random.split(state.key, 3)
-        envs, traj = rollout(state, k_roll)
+        (envs, digest), traj = rollout(state, k_roll)
         last = denormalise(state.value_norm, normalised_value(state.critic, envs.obs.agents_view, envs.obs.global_state))
         next_values = jnp.concatenate([traj.value[1:], last[None]], axis=0)
         advantage, returns = gae(
@@ -303,19 +313,21 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             return jax.lax.scan(minibatch, carry, shuffled)
 
         (params, opt_state), stats = jax.lax.scan(epoch, ((state.actor, state.critic), state.opt_state), jax.random.split(k_epochs, c.epochs))
-        new = replace(state, actor=params[0], critic=params[1], opt_state=opt_state, value_norm=vn, env=envs, key=key, updates=state.updates + 1)
-        return new, (jax.tree_util.tree_map(jnp.mean, stats), episode_totals(traj.info, pool, c.num_worlds))
+        new = replace(state, actor=params[0], critic=params[1], opt_state=opt_state, value_norm=vn, env=envs, key=key, updates=state.updates + 1, digest=digest)
+        return new, (jax.tree_util.tree_map(jnp.mean, stats), episode_totals(traj.info, pool, c.num_worlds), episode_log(traj))
 
     def update_chunk(state: LearnerState) -> tuple[LearnerState, dict]:
         """K updates; returns the chunk's mean losses, its finished episodes' sums and whether
         the loss and every parameter stayed finite."""
-        state, (stats, totals) = jax.lax.scan(update, state, None, length=c.updates_per_chunk)
+        state, (stats, totals, log) = jax.lax.scan(update, state, None, length=c.updates_per_chunk)
         stats = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), stats)
         totals = jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), totals)
         finite = jnp.all(jnp.isfinite(stats["loss"]))
         for leaf in jax.tree_util.tree_leaves((state.actor, state.critic)):
             finite = finite & jnp.all(jnp.isfinite(leaf))
-        return state, {**stats, **totals, "finite": finite}
+        # (K * T, W) per rollout step and world: what the audit records of finished episodes need.
+        log = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), log)
+        return state, {**stats, **totals, "finite": finite, "episode_log": log}
 
     init_fn, chunk_fn = jax.jit(init), jax.jit(update_chunk)
     if devices is not None and len(devices) > 1:
@@ -337,7 +349,17 @@ def state_shardings(state: LearnerState, mesh: Mesh) -> LearnerState:
     return replace(
         jax.tree_util.tree_map(lambda _: whole, state),
         env=jax.tree_util.tree_map(lambda _: split, state.env),
+        digest=split,
     )
+
+
+def episode_log(traj: Transition) -> dict:
+    """(T, W) per step and world: whether an episode ended there, and its digest and results."""
+    info = traj.info
+    return {
+        "finished": info["episode_finished"], "digest": traj.episode_digest, "return": info["episode_return"],
+        "success": info["episode_success"], "length": info["episode_length"], "hard_stops": info["episode_hard_stops"],
+    }
 
 
 def episode_totals(info: dict, pool: int, num_worlds: int) -> dict:
