@@ -7,6 +7,8 @@ import copy
 import json
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
@@ -22,9 +24,10 @@ from defoneos_mava.scenario.build import build_env, load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "scenarios").glob("scn-*.yaml"))
 IDS = [p.name[:7] for p in SCENARIOS]
-# Each short evaluation is one compile of the scenario's episode loop (~15-35 s on 2 CPU cores).
-# Those over ~30 s here run with -m slow; scn-012's short run is covered by test_scn012_runs_30s.
-SHORT_SLOW = {"scn-007", "scn-008", "scn-010", "scn-012"}
+# Each short evaluation is one compile of the scenario's episode loop (~15-35 s on 2 CPU cores
+# from a cold cache). The default suite evaluates one scenario of each family and traces a step
+# of every scenario (test_every_scenario_steps); the rest evaluate with -m slow.
+SHORT_SLOW = {"scn-002", "scn-004", "scn-006", "scn-007", "scn-008", "scn-010", "scn-012"}
 
 
 def _marked(ids_slow: set[str]) -> list:
@@ -104,6 +107,17 @@ def test_scenario_evaluates_full(path, tmp_path, small_batches):
     _evaluate(path, tmp_path / "report")
 
 
+@pytest.mark.parametrize("path", SCENARIOS, ids=IDS)
+def test_every_scenario_steps(path):
+    """Reset and one step of every scenario, traced (shapes and dtypes checked, no compile)."""
+    env, params = build_env(load_scenario(path))
+    state = jax.eval_shape(lambda k: env.reset(k, params), jax.random.PRNGKey(0))
+    nxt = jax.eval_shape(lambda s: env.step(s, jnp.zeros((env.n_agents, 4))), state)
+    assert nxt.reward.shape == (env.n_agents,) and nxt.obs.agents_view.shape == (env.n_agents, env.obs_size)
+    assert nxt.metrics["reward_terms"].shape == (len(env.reward_program.names),)
+
+
+@pytest.mark.slow
 def test_scn012_runs_30s(tmp_path, small_batches):
     doc = _evaluate(_shortened(SCENARIOS[11], tmp_path, 30.0), tmp_path / "report")
     assert doc["scenario"]["id"] == "scn-012"
@@ -271,8 +285,8 @@ def test_cli_corrupt_checkpoint(tmp_path, capsys):
 
 def test_cli_scripted_happy_path(tmp_path, capsys, small_batches):
     out = tmp_path / "report"
-    evaluate.main(["--scripted", "--scenario", "scenarios/scn-006-heathrow-swarm.yaml", "--episodes", "2", "--report", str(out)])
+    evaluate.main(["--scripted", "--scenario", "scenarios/scn-005-hyde-park.yaml", "--episodes", "2", "--report", str(out)])
     assert {p.name for p in out.iterdir()} == {"evaluation.json", "evaluation.md", "evaluation.png"}
     doc = json.loads((out / "evaluation.json").read_text())
-    assert doc["episodes"] == 2 and doc["scenario"]["id"] == "scn-006"
-    assert "scn-006: all criteria met in" in capsys.readouterr().out
+    assert doc["episodes"] == 2 and doc["scenario"]["id"] == "scn-005"
+    assert "scn-005: all criteria met in" in capsys.readouterr().out
