@@ -254,3 +254,20 @@ def test_reweight_without_recompile(hover_env):
     np.testing.assert_allclose(np.asarray(b.reward).sum(), tb.sum(), rtol=1e-5)
     assert float(np.abs(np.asarray(zero.reward)).sum()) == 0.0
     assert not np.allclose(np.asarray(a.reward), np.asarray(b.reward))
+
+
+def test_team_terms_share_the_team_total_and_a_team_value_once():
+    import jax.numpy as jnp
+
+    from defoneos_mava.rewards.expr import compile_expression
+    from defoneos_mava.rewards.registry import RewardProgram
+
+    exprs = (compile_expression("per_drone", {"per_drone"}), compile_expression("whole_team", {"whole_team"}))
+    program = RewardProgram(
+        family="t", names=("a", "b"), whens=("event", "event"), applies=("team", "team"), hard_stops=(False, False),
+        expressions=exprs, default_weights=(1.0, 1.0), registry_defaults=(1.0, 1.0), registry_digest="",
+    )
+    signals = {"per_drone": jnp.array([1.0, 2.0, 4.0]), "whole_team": jnp.float32(5.0), "episode_end": jnp.float32(0.0)}
+    out = program.contributions(jnp.ones(2), signals, jnp.array([True, True, False]), 0.05)
+    assert out[:, 0].tolist() == [3.0, 3.0, 3.0]  # 1 + 2 from the flying drones, to every drone
+    assert out[:, 1].tolist() == [5.0, 5.0, 5.0]  # a team-wide value is not multiplied by the team size

@@ -161,9 +161,10 @@ class RewardProgram:
         n = team_mask.shape[0]
         columns = []
         for expr, when, applies in zip(self.expressions, self.whens, self.applies):
-            value = jnp.broadcast_to(expr(signals), (n,))  # a team-wide signal reaches every drone
-            if applies == "team":
-                value = jnp.broadcast_to(jnp.sum(jnp.where(team_mask, value, 0.0)), (n,))
+            raw = expr(signals)
+            if applies == "team" and raw.ndim:
+                raw = jnp.sum(jnp.where(team_mask, raw, 0.0))  # per-drone values: the team's total
+            value = jnp.broadcast_to(raw, (n,))  # a team-wide value reaches every drone
             if when == "per_second":
                 value = value * tick_s
             elif when == "episode_end":
