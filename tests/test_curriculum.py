@@ -176,6 +176,9 @@ def test_sigkilled_run_resumes_to_bit_identical_parameters(tmp_path):
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed; raise the budget"
     chunk_at_kill = ckpt.read_document(latest)["progress"]["chunk"]
+    from defoneos_mava.audit import verify_log
+
+    verify_log(run)  # the durable prefix of the killed run's audit log verifies
     resumed = train(cur, run, "--resume", "--checkpoint-every", "1")
     assert resumed.returncode == 3, resumed.stderr
     a = ckpt.load(tmp_path / "whole" / "stages" / "s1.npz", stage_file_template(tmp_path / "whole" / "stages" / "s1.npz"))[0]
@@ -186,6 +189,17 @@ def test_sigkilled_run_resumes_to_bit_identical_parameters(tmp_path):
 
     chunks = [json.loads(l)["chunk"] for l in (run / "metrics.jsonl").read_text().splitlines() if '"kind": "chunk"' in l]
     assert chunks == list(range(1, len(chunks) + 1))
+    # The resumed run continued the same signed chain, and every chunk's parameter digest in it
+    # equals the uninterrupted run's: training replays from the seed, chunk by chunk.
+    log = verify_log(run, require_closed=True)
+    assert len(log.segments) >= 2
+
+    def parameter_digests(run_dir):
+        found = {}
+        verify_log(run_dir, on_record=lambda r: found.__setitem__(r.body["chunk"], r.body["digests"]["parameters"]) if r.body.get("kind") == "training_chunk" else None)
+        return found
+
+    assert parameter_digests(run) == parameter_digests(tmp_path / "whole")
 
 
 def test_s2_starts_above_a_fresh_policy_after_s1_transfer(tmp_path):
