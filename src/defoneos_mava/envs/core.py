@@ -317,6 +317,20 @@ class SwarmEnv:
         command = actions * jnp.asarray(VELOCITY_BOUNDS)
         step_fn = sim.make_step(self.sim_config)
         drones = step_fn(state.sim_params, state.sim, command, k_sim)
+        return self.advance(state, drones, (key, k_sense, k_comms, k_task, k_jam))
+
+    def advance(self, state: EnvState, drones: DroneState, keys: tuple[jax.Array, ...] | None = None) -> EnvState:
+        """Everything a step does after the physics tick, given the drones that tick produced:
+        sensing, the task, comms, signals, reward and observations. ``step`` calls it with the
+        simulator's drones; the MAVLink adapter calls it with drones rebuilt from telemetry, so
+        a policy flying a real vehicle sees the observation it was trained on. ``keys`` are
+        (next key, sense, comms, task, jamming); by default split from ``state.key`` as ``step``
+        does (the first of its six, the physics key, unused)."""
+        params = state.params
+        if keys is None:
+            key, _, k_sense, k_comms, k_task, k_jam = jax.random.split(state.key, 6)
+        else:
+            key, k_sense, k_comms, k_task, k_jam = keys
         meas = sense(state.sim_params.sensors, drones, k_sense)
         t = state.step + 1
         out = self.task.update(params, state.task, drones, meas, t, k_task)

@@ -1,0 +1,239 @@
+"""The PX4-SITL-style endpoint over UDP with a pymavlink client, and the adapter flying it.
+
+The endpoint runs in a thread of the test process at a speed factor (vehicle time runs faster
+than the wall clock), on a free block of ports, so parallel runs do not collide.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mavlink_client import Client, Streamer, free_port_block, mavlink
+
+from defoneos_mava.mavlink import px4
+from defoneos_mava.mavlink.endpoint import Endpoint, EndpointConfig
+from defoneos_mava.mavlink.vehicle import Kinematics, Vehicle, parse_setpoint
+
+SPEED = 4.0  # vehicle seconds per wall second in these tests
+
+
+class Running:
+    """An endpoint serving in a background thread, and a client per vehicle."""
+
+    def __init__(self, vehicles: int = 1, speed: float = SPEED) -> None:
+        base = free_port_block(2 * vehicles)
+        self.config = EndpointConfig(vehicles=vehicles, speed_factor=speed, vehicle_port_base=base, offboard_port_base=base + vehicles)
+        self.endpoint = Endpoint(self.config)
+        self.clients = [Client(base + vehicles + i, base + i, target_system=i + 1) for i in range(vehicles)]
+        self.thread = threading.Thread(target=self.endpoint.run, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.endpoint.stop()
+        self.thread.join(timeout=10)
+        self.endpoint.close()
+        for c in self.clients:
+            c.close()
+
+    def sleep(self, vehicle_seconds: float) -> None:
+        """Wait until the vehicles' clock has moved on by ``vehicle_seconds`` (however busy the
+        host is), draining the clients meanwhile."""
+        until = self.endpoint.now + vehicle_seconds
+        while self.endpoint.now < until:
+            for c in self.clients:
+                c.poll(0.01)
+                c.inbox.clear()
+
+    def wall(self, vehicle_seconds: float) -> float:
+        return vehicle_seconds / self.config.speed_factor
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = Running(1)
+    w.clients[0].wait_for("HEARTBEAT", timeout=60)  # the first tick compiles the world
+    yield w
+    w.close()
+
+
+def heartbeat_mode(c: Client):
+    hb = c.wait_for("HEARTBEAT")
+    return bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), px4.decode_custom_mode(hb.custom_mode)
+
+
+def fresh(c: Client, kind: str, after: float, timeout: float = 5.0):
+    """The first ``kind`` stamped (time_boot_ms) at or after vehicle time ``after``."""
+    return c.wait_for(kind, timeout, lambda m: m.time_boot_ms >= after * 1000)
+
+
+def land_and_disarm(w: Running, c: Client) -> None:
+    """Back to the ground, disarmed, in Hold: the state every flight test starts from."""
+    arm, _ = heartbeat_mode(c)
+    if arm:
+        c.command(px4.CMD_NAV_LAND)
+        c.wait_for("HEARTBEAT", timeout=w.wall(60) + 5, predicate=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def take_off(w: Running, c: Client, height: float = 5.0) -> None:
+    assert c.command(px4.CMD_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+    ack = c.command(px4.CMD_NAV_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan, w.config.origin.alt + height)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    c.wait_for("LOCAL_POSITION_NED", timeout=w.wall(20) + 5, predicate=lambda m: m.z < -(height - 0.3))
+    c.wait_for("HEARTBEAT", timeout=w.wall(5) + 3, predicate=lambda m: px4.decode_custom_mode(m.custom_mode) == (4, 3))
+
+
+# -- pure rules, no network -------------------------------------------------------------------
+
+
+def test_custom_mode_encoding_matches_px4():
+    assert px4.FlightMode.OFFBOARD.custom_mode == 6 << 16
+    assert px4.FlightMode.HOLD.custom_mode == 4 << 16 | 3 << 24
+    assert px4.decode_custom_mode(px4.encode_custom_mode(4, 6)) == (4, 6)
+    assert px4.flight_mode_of(4, 0) is px4.FlightMode.HOLD and px4.flight_mode_of(3, 0) is None
+
+
+def test_setpoint_frames_and_masks():
+    yaw = math.pi / 2  # facing east: body forward is world east
+    body = parse_setpoint(px4.FRAME_BODY_NED, 0x5C7, 2.0, 0.0, -1.0, math.nan, 0.3, yaw)
+    np.testing.assert_allclose(body.vel, [0.0, 2.0, -1.0], atol=1e-9)
+    assert body.yaw_rate == 0.3
+    local = parse_setpoint(px4.FRAME_LOCAL_NED, 0x9C7, 1.0, 0.0, 0.0, 1.0, math.nan, yaw)
+    assert local.yaw == 1.0 and local.yaw_rate is None
+    assert parse_setpoint(px4.FRAME_LOCAL_NED, 0x0DF8, 1, 1, 1, 0, 0, 0) is None  # a position target
+    assert parse_setpoint(7, 0x5C7, 1, 1, 1, 0, 0, 0) is None  # LOCAL_OFFSET_NED is not flown
+    assert parse_setpoint(1, 0x5C7, math.nan, 0, 0, 0, 0, 0) is None
+
+
+def test_offboard_loss_failsafe_rule():
+    v = Vehicle(0, np.zeros(3))
+    kin = Kinematics(np.array([0.0, 0.0, -5.0]), np.zeros(3), 0.0)
+    v.armed, v.landed = True, False
+    sp = parse_setpoint(1, 0x5C7, 1, 0, 0, 0, 0, 0)
+    for t in (0.0, 0.1, 0.2):
+        v.receive_setpoint(sp, t)
+    assert v.stream_live(0.25)
+    v.mode = px4.FlightMode.OFFBOARD
+    v.update(kin, 1.1)
+    assert v.mode is px4.FlightMode.OFFBOARD
+    v.update(kin, 1.25)  # 1.05 s since the last setpoint > COM_OF_LOSS_T
+    assert v.mode is px4.FlightMode.HOLD and "lost" in v.failsafe_text
+
+
+# -- over UDP --------------------------------------------------------------------------------
+
+
+def test_heartbeat_fields_and_rate(world):
+    c = world.clients[0]
+    beats = []
+    end = time.monotonic() + world.wall(3.2)
+    while time.monotonic() < end:
+        c.poll(0.02)
+        beats += [m for m in c.inbox if m.get_type() == "HEARTBEAT"]
+        c.inbox.clear()
+    assert 2 <= len(beats) <= 4  # 1 Hz of vehicle time
+    hb = beats[-1]
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.type == mavlink.MAV_TYPE_QUADROTOR
+    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    for kind in ("SYS_STATUS", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "ATTITUDE", "ATTITUDE_QUATERNION", "GPS_RAW_INT", "LOCAL_POSITION_NED"):
+        c.wait_for(kind, timeout=3)
+    status = c.latest["SYS_STATUS"]
+    assert status.onboard_control_sensors_health & px4.HEALTHY_SENSORS == px4.HEALTHY_SENSORS
+
+
+def test_requests_autopilot_version_home_and_unsupported(world):
+    c = world.clients[0]
+    ack = c.command(px4.CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    version = c.wait_for("AUTOPILOT_VERSION", timeout=3, keep=True)
+    assert version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert c.command(px4.CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION).result == mavlink.MAV_RESULT_ACCEPTED
+    home = c.wait_for("HOME_POSITION", timeout=3, keep=True)
+    assert abs(home.latitude / 1e7 - world.config.origin.lat) < 1e-6
+    assert c.command(31999).result == mavlink.MAV_RESULT_UNSUPPORTED  # not a command PX4 flies here
+    assert c.command(px4.CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, 200_000).result == mavlink.MAV_RESULT_ACCEPTED
+    c.wait_for("BATTERY_STATUS", timeout=2)
+
+
+def test_ack_goes_to_the_senders_ids(world):
+    c = world.clients[0]
+    ack = c.command(px4.CMD_ARM_DISARM, 0)  # disarm while disarmed: accepted, nothing changes
+    assert (ack.target_system, ack.target_component) == (255, 190)
+    c.mav.srcSystem, c.mav.srcComponent = 42, 7
+    try:
+        ack = c.command(px4.CMD_ARM_DISARM, 0)
+        assert (ack.target_system, ack.target_component) == (42, 7)
+    finally:
+        c.mav.srcSystem, c.mav.srcComponent = 255, 190
+
+
+def test_offboard_refused_without_setpoints_then_accepted_and_flies_local_ned(world):
+    c = world.clients[0]
+    land_and_disarm(world, c)
+    take_off(world, c)
+    ack = c.command(px4.CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    assert ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    streamer = Streamer(c, 20.0 * SPEED, vx=2.0, vy=-1.0, vz=0.0)  # 20 Hz of vehicle time
+    try:
+        world.sleep(0.6)
+        ack = c.command(px4.CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        assert heartbeat_mode(c) == (True, (6, 0))
+        world.sleep(4.0)
+        lp = c.wait_for("LOCAL_POSITION_NED")
+        assert abs(lp.vx - 2.0) < 0.3 and abs(lp.vy + 1.0) < 0.3 and abs(lp.vz) < 0.3
+    finally:
+        streamer.stop()
+    # Setpoint loss: Hold after COM_OF_LOSS_T (1 s of vehicle time), not before.
+    lost_at = world.endpoint.now
+    hb = c.wait_for("HEARTBEAT", timeout=world.wall(3) + 2, predicate=lambda m: px4.decode_custom_mode(m.custom_mode) == (4, 3))
+    held_at = world.endpoint.now
+    assert 1.0 <= held_at - lost_at <= 2.2  # 1 s, plus up to one heartbeat period to see it
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    world.sleep(3.0)
+    lp = c.wait_for("LOCAL_POSITION_NED")
+    assert math.hypot(lp.vx, lp.vy) < 0.5  # holding
+
+
+def test_body_ned_velocity_with_yaw_rate(world):
+    c = world.clients[0]
+    arm, _ = heartbeat_mode(c)
+    if not arm:
+        take_off(world, c)
+    streamer = Streamer(c, 20.0 * SPEED, vx=0.0, vy=0.0, vz=0.0)
+    try:
+        world.sleep(0.6)
+        assert c.command(px4.CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
+        # Yaw to face east by yaw rate, then fly "forward" in BODY_NED: the world velocity is east.
+        streamer.set(frame=px4.FRAME_BODY_NED, type_mask=px4.MASK_VELOCITY_YAW_RATE, yaw_rate=0.5)
+        c.wait_for("ATTITUDE", timeout=world.wall(8) + 3, predicate=lambda m: abs(m.yaw - math.pi / 2) < 0.15)
+        assert abs(c.latest["ATTITUDE"].yawspeed - 0.5) < 0.15
+        streamer.set(yaw_rate=0.0, vx=2.0)
+        world.sleep(4.0)
+        lp = c.wait_for("LOCAL_POSITION_NED")
+        assert abs(lp.vy - 2.0) < 0.35 and abs(lp.vx) < 0.5
+        # An absolute yaw (0x9C7) brings it back north.
+        streamer.set(frame=px4.FRAME_LOCAL_NED, type_mask=px4.MASK_VELOCITY_YAW, vx=0.0, yaw=0.0)
+        c.wait_for("ATTITUDE", timeout=world.wall(8) + 3, predicate=lambda m: abs(m.yaw) < 0.1)
+    finally:
+        streamer.stop()
+
+
+def test_land_and_disarm(world):
+    c = world.clients[0]
+    arm, _ = heartbeat_mode(c)
+    if not arm:
+        take_off(world, c, 3.0)
+    assert c.command(px4.CMD_ARM_DISARM, 0).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # not in the air
+    assert c.command(px4.CMD_NAV_LAND).result == mavlink.MAV_RESULT_ACCEPTED
+    c.wait_for("EXTENDED_SYS_STATE", timeout=3, predicate=lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_LANDING)
+    c.wait_for("EXTENDED_SYS_STATE", timeout=world.wall(40) + 5, predicate=lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND)
+    c.wait_for("HEARTBEAT", timeout=world.wall(5) + 3, predicate=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+    lp = c.wait_for("LOCAL_POSITION_NED")
+    assert lp.z > -0.2
