@@ -237,3 +237,90 @@ def test_land_and_disarm(world):
     c.wait_for("HEARTBEAT", timeout=world.wall(5) + 3, predicate=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
     lp = c.wait_for("LOCAL_POSITION_NED")
     assert lp.z > -0.2
+
+
+# -- fuzz -----------------------------------------------------------------------------------
+
+
+def fuzz_packets(count: int, seed: int = 0) -> list[bytes]:
+    """Random bytes, well-formed messages with random (and non-finite) fields, and mutations of
+    both: bit flips, truncations, extensions, wrong lengths and wrong CRCs."""
+    rng = random.Random(seed)
+    enc = mavlink.MAVLink(None, srcSystem=77, srcComponent=1)
+    wild = lambda: rng.choice([0.0, 1.0, -1.0, math.nan, math.inf, -math.inf, 1e30, -1e30, rng.uniform(-1e4, 1e4)])  # (no force-disarm 21196: a valid kill is not malformed input)
+    def well_formed() -> bytes:
+        kind = rng.randrange(5)
+        if kind == 0:
+            cmd = rng.choice([400, 176, 22, 21, 512, 520, 410, rng.randrange(65536)])
+            m = mavlink.MAVLink_command_long_message(rng.choice([0, 1, rng.randrange(256)]), rng.choice([0, 1, rng.randrange(256)]), cmd, rng.randrange(256), *(wild() for _ in range(7)))
+        elif kind == 1:
+            m = mavlink.MAVLink_set_position_target_local_ned_message(
+                rng.randrange(2**32), rng.choice([0, 1]), 1, rng.choice([1, 8, rng.randrange(256)]), rng.choice([0x5C7, 0x9C7, rng.randrange(65536)]),
+                *(wild() for _ in range(11)),
+            )
+        elif kind == 2:
+            m = mavlink.MAVLink_command_int_message(1, 1, rng.randrange(256), rng.choice([400, 22, 176, rng.randrange(65536)]), 0, 0, *(wild() for _ in range(4)), rng.randrange(-2**31, 2**31), rng.randrange(-2**31, 2**31), wild())
+        elif kind == 3:
+            m = mavlink.MAVLink_heartbeat_message(rng.randrange(256), rng.randrange(256), rng.randrange(256), rng.randrange(2**32), rng.randrange(256), 3)
+        else:
+            m = mavlink.MAVLink_param_request_list_message(1, 1)
+        try:
+            return m.pack(enc, force_mavlink1=rng.random() < 0.2)
+        except Exception:  # a value the encoder itself refuses
+            return bytes(rng.randrange(256) for _ in range(20))
+
+    packets = []
+    for _ in range(count):
+        roll = rng.random()
+        if roll < 0.25:
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 300)))
+        elif roll < 0.5:
+            data = well_formed()
+        else:
+            data = bytearray(well_formed())
+            how = rng.randrange(5)
+            if how == 0 and data:
+                for _ in range(rng.randint(1, 4)):
+                    data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+            elif how == 1:
+                data = data[: rng.randrange(len(data) + 1)]
+            elif how == 2:
+                data += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))
+            elif how == 3 and len(data) > 2:
+                data[1] = rng.randrange(256)  # payload length
+            elif how == 4:
+                data = data + data + data[: rng.randrange(len(data) + 1)]  # several, the last torn
+            data = bytes(data)
+        packets.append(data)
+    return packets
+
+
+def test_fuzz_then_a_well_behaved_client_still_flies(world):
+    c = world.clients[0]
+    endpoint = world.endpoint
+    before_ticks, before_rejected = endpoint.ticks, endpoint.rejected
+    for k, data in enumerate(fuzz_packets(10_000)):
+        c.sock.sendto(data, c.vehicle)
+        if k % 200 == 199:  # let the socket buffer drain: a flood that is dropped tests nothing
+            world.sleep(0.05)
+    world.sleep(1.0)
+    assert world.thread.is_alive() and endpoint.ticks > before_ticks
+    assert endpoint.rejected > before_rejected
+    # A hostile SET_MESSAGE_INTERVAL may have silenced streams: a client asks for its defaults.
+    for msg_id in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_ATTITUDE):
+        assert c.command(px4.CMD_SET_MESSAGE_INTERVAL, msg_id, 0).result == mavlink.MAV_RESULT_ACCEPTED
+    arm, _ = heartbeat_mode(c)
+    if arm:  # the fuzz may have armed and launched it: bring it down first
+        c.command(px4.CMD_NAV_LAND)
+        c.wait_for("HEARTBEAT", timeout=world.wall(120) + 5, predicate=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+    take_off(world, c, 3.0)
+    streamer = Streamer(c, 20.0 * SPEED, vx=0.0, vy=1.5, vz=0.0)
+    try:
+        world.sleep(0.6)
+        assert c.command(px4.CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
+        world.sleep(4.0)
+        lp = c.wait_for("LOCAL_POSITION_NED")
+        assert abs(lp.vy - 1.5) < 0.3
+    finally:
+        streamer.stop()
+    land_and_disarm(world, c)

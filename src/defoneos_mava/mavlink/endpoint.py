@@ -71,21 +71,21 @@ class EndpointConfig:
 
 
 def make_world_tick(config: EndpointConfig):
-    """The jitted tick of the endpoint's world and its parameters: ``tick(state, command (N, 4),
-    motors_on (N,), key) -> (state, snapshot (N, 18))``.
+    """The jitted tick of the endpoint's world and its initial state: ``tick(state, command
+    (N, 4), held (N,), key) -> (state, snapshot (N, 18))``.
 
-    A vehicle whose motors are off (disarmed, or idling on the ground) keeps its state with
-    rotors stopped, which is what the ground and landing gear would do."""
+    A vehicle ``held`` (on the ground, disarmed or idling) keeps its position with rotors
+    stopped, which is what the ground and landing gear would do."""
     sim_config = sim.SimConfig(n_drones=config.vehicles, substeps=config.substeps)
     params = sim.make_params(sim_config, config.airframe, dt=config.tick_s)
     step = sim.make_step(sim_config)
 
     @jax.jit
-    def tick(state: DroneState, command: jax.Array, motors_on: jax.Array, key: jax.Array):
+    def tick(state: DroneState, command: jax.Array, held: jax.Array, key: jax.Array):
         new = step(params, state, command, key)
         idle = replace(state, vel=jnp.zeros_like(state.vel), omega=jnp.zeros_like(state.omega), accel=jnp.zeros_like(state.accel),
                        rotor_speed=jnp.zeros_like(state.rotor_speed), ctrl=jax.tree_util.tree_map(jnp.zeros_like, state.ctrl))
-        new = jax.tree_util.tree_map(lambda a, b: jnp.where(motors_on.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, idle)
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(held.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), new, idle)
         snapshot = jnp.concatenate([new.pos, new.vel, new.quat, new.omega, new.accel, new.voltage[:, None], new.soc[:, None]], axis=-1)
         return new, snapshot
 
@@ -178,13 +178,13 @@ class Endpoint:
         for i, link in enumerate(self.links):
             self._receive(i, link, kins[i])
         commands = np.zeros((len(self.vehicles), 4), np.float32)
-        motors = np.zeros((len(self.vehicles),), bool)
+        held = np.zeros((len(self.vehicles),), bool)
         for i, v in enumerate(self.vehicles):
             v.update(kins[i], self.now)
             commands[i] = v.velocity_command(kins[i], self.now)
-            motors[i] = v.motors_on()
+            held[i] = v.held_still()
         key = jax.random.fold_in(self._key, self.ticks)
-        self._state, snapshot = self._tick(self._state, jnp.asarray(commands), jnp.asarray(motors), key)
+        self._state, snapshot = self._tick(self._state, jnp.asarray(commands), jnp.asarray(held), key)
         self._snapshot = np.asarray(snapshot)
         self.ticks += 1
         self.now = self.ticks * self.config.tick_s

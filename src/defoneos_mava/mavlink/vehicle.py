@@ -261,7 +261,9 @@ class Vehicle:
         """(4,) the velocity setpoint (NED m/s, yaw rate rad/s) the controller flies this tick."""
         p = self.params
         if not self.armed:
-            return np.zeros(4)
+            # Disarmed in the air (a forced disarm) it falls: the velocity-controlled simulator
+            # comes closest to stopped motors with the fastest descent it is allowed.
+            return np.zeros(4) if self.landed else np.array([0.0, 0.0, VELOCITY_BOUNDS[2], 0.0])
         if self.mode is FlightMode.OFFBOARD and self.setpoint is not None:
             vel = self.setpoint.vel
             cmd = np.array([vel[0], vel[1], vel[2], yaw_rate_for(self.setpoint, kin.yaw, p)])
@@ -277,11 +279,12 @@ class Vehicle:
             cmd = np.r_[hold_velocity(target, kin.pos, p), 0.0]
         return np.clip(cmd, -np.asarray(VELOCITY_BOUNDS), np.asarray(VELOCITY_BOUNDS))
 
-    def motors_on(self) -> bool:
-        """Whether the simulator should spin this vehicle's rotors (armed and not idling on the
-        ground; an idle grounded vehicle is held still, as its landing gear would)."""
-        if not self.armed:
-            return False
+    def held_still(self) -> bool:
+        """Whether the simulator should hold this vehicle still with its rotors stopped: on the
+        ground, and disarmed or idling (the ground and the landing gear would hold it)."""
         if not self.landed:
+            return False
+        if not self.armed:
             return True
-        return self.mode is FlightMode.TAKEOFF or (self.mode is FlightMode.OFFBOARD and self.setpoint is not None and self.setpoint.vel[2] < -0.1)
+        climbing = self.mode is FlightMode.TAKEOFF or (self.mode is FlightMode.OFFBOARD and self.setpoint is not None and self.setpoint.vel[2] < -0.1)
+        return not climbing
