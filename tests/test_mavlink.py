@@ -7,6 +7,7 @@ than the wall clock), on a free block of ports, so parallel runs do not collide.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 import random
 import threading
 import time
@@ -324,3 +325,36 @@ def test_fuzz_then_a_well_behaved_client_still_flies(world):
     finally:
         streamer.stop()
     land_and_disarm(world, c)
+
+
+# -- the adapter ---------------------------------------------------------------------------------
+
+FORMATION_PAIR = Path(__file__).parent / "data" / "scn-formation-pair.yaml"
+FORMATION_EPISODE = 2  # seed 0, episode 2: the scripted pair succeeds in the JAX env in 7.5 s
+
+
+def test_adapter_flies_the_scripted_formation_on_two_vehicles(tmp_path):
+    """The adapter's whole path (connect, arm, takeoff, offboard, the mirror's observations,
+    the policy, MCAP, land, disarm) with the formation family's scripted baseline on two
+    endpoint vehicles; compared with the same seeded episode in the JAX env."""
+    from defoneos_mava import fly
+    from defoneos_mava.mavlink.flight_log import read_log
+
+    w = Running(2, speed=2.0)
+    try:
+        endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
+        for c in w.clients:  # the adapter listens on these ports instead
+            c.close()
+        log = tmp_path / "flight.mcap"
+        summary = fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints,
+                            "--episode", str(FORMATION_EPISODE), "--log", str(log), "--compare", "--connect-timeout", "90"])
+    finally:
+        w.close()
+    print(summary)
+    assert summary["mission"]["success"] and summary["jax_reference"]["success"]
+    assert abs(summary["mission"]["steps"] - summary["jax_reference"]["steps"]) <= 20
+    assert summary["jax_reference"]["rms_position_difference_m"] < 1.5
+    assert all(not v.armed and v.landed for v in w.endpoint.vehicles)
+    topics = [t for t, _ in read_log(log)]
+    assert topics.count("/decision") == summary["mission"]["steps"] and topics.count("/telemetry") == 2 * summary["mission"]["steps"]
+    print(summary)
