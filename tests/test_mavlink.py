@@ -118,7 +118,7 @@ def test_offboard_loss_failsafe_rule():
     sp = parse_setpoint(1, 0x5C7, 1, 0, 0, 0, 0, 0)
     for t in (0.0, 0.1, 0.2):
         v.receive_setpoint(sp, t)
-    assert v.stream_live(0.25)
+    assert v.stream_live(0.25) and not v.stream_live(0.75)  # > 2 Hz: younger than 0.5 s
     v.mode = px4.FlightMode.OFFBOARD
     v.update(kin, 1.1)
     assert v.mode is px4.FlightMode.OFFBOARD

@@ -141,10 +141,11 @@ class Vehicle:
     # -- the offboard stream ----------------------------------------------------------------
 
     def stream_live(self, now: float) -> bool:
-        """Proof of life: the last two setpoints came faster than 2 Hz and the last is recent."""
-        last, before = self.setpoint_times[1], self.setpoint_times[0]
-        period = 1.0 / self.params.OFFBOARD_MIN_RATE_HZ
-        return now - last < period and last - before < period
+        """Proof of life: a setpoint younger than one period of the 2 Hz minimum rate. (PX4
+        counts offboard as available on a recent setpoint, which is how MAVSDK can start
+        offboard right after its first one; a stream slower than 2 Hz fails this check
+        between its setpoints.)"""
+        return now - self.setpoint_times[1] < 1.0 / self.params.OFFBOARD_MIN_RATE_HZ
 
     def receive_setpoint(self, sp: VelocitySetpoint, now: float) -> None:
         self.setpoint = sp
