@@ -340,7 +340,7 @@ def test_adapter_flies_the_scripted_formation_on_two_vehicles(tmp_path):
     from defoneos_mava import fly
     from defoneos_mava.mavlink.flight_log import read_log
 
-    w = Running(2, speed=2.0)
+    w = Running(2, speed=2.0)  # faster than 2x, a shared 2-core host falls behind the vehicles
     try:
         endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
         for c in w.clients:  # the adapter listens on these ports instead
@@ -358,3 +358,61 @@ def test_adapter_flies_the_scripted_formation_on_two_vehicles(tmp_path):
     topics = [t for t, _ in read_log(log)]
     assert topics.count("/decision") == summary["mission"]["steps"] and topics.count("/telemetry") == 2 * summary["mission"]["steps"]
     print(summary)
+
+
+def test_adapter_without_vehicles_says_so_and_exits_2(tmp_path, capsys):
+    from defoneos_mava import fly
+
+    base = free_port_block(2)
+    endpoints = f"udpin:127.0.0.1:{base},udpin:127.0.0.1:{base + 1}"
+    with pytest.raises(SystemExit) as exit_info:
+        fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints, "--connect-timeout", "1", "--log", str(tmp_path / "f.mcap")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "a heartbeat from every vehicle did not happen" in err and "Fix:" in err and "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_adapter_reports_a_refused_arm_and_exits_2(tmp_path, capsys):
+    from defoneos_mava import fly
+
+    w = Running(2)
+    for c in w.clients:
+        c.close()
+    w.endpoint.vehicles[1]._arm_disarm = lambda *a: (mavlink.MAV_RESULT_DENIED, "Arming denied: test")
+    endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints, "--connect-timeout", "60", "--log", str(tmp_path / "f.mcap")])
+    finally:
+        w.close()
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "vehicle 1 (sysid 2)" in err and "refused arming: denied (Arming denied: test)" in err
+    assert (tmp_path / "f.mcap").exists()  # the log of what happened is kept
+
+
+@pytest.mark.slow
+def test_adapter_reports_a_lost_link(tmp_path, capsys):
+    """The endpoint goes away once the vehicles are armed: one message, exit 2, and the adapter
+    does not hang."""
+    from defoneos_mava import fly
+
+    w = Running(2)
+    for c in w.clients:
+        c.close()
+    original = w.endpoint.vehicles[0]._takeoff
+
+    def takeoff_then_vanish(*args):
+        threading.Timer(0.2, w.endpoint.stop).start()  # the SITL "crashes" mid-takeoff
+        return original(*args)
+
+    w.endpoint.vehicles[0]._takeoff = takeoff_then_vanish
+    endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints, "--connect-timeout", "60", "--log", str(tmp_path / "f.mcap")])
+    finally:
+        w.close()
+    assert exit_info.value.code == 2
+    assert "lost the link to vehicle 0 (sysid 1)" in capsys.readouterr().err

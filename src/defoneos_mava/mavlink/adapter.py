@@ -295,15 +295,17 @@ def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOr
         raise UserError("this family has red drones, which the adapter cannot fly or sense over MAVLink", field="--scenario", fix="fly a cooperative family (hover, waypoint, formation, search, patrol)")
     if len(config.endpoints) != env.n_agents:
         raise UserError(f"the scenario's blue force has {env.n_agents} drones but {len(config.endpoints)} vehicles were given", field="--vehicles", fix=f"pass --vehicles {env.n_agents} (and as many --endpoints)")
-    mirror = Mirror(env, params, config.seed, config.episode)
-    policy.decide(mirror.state), policy.decide(mirror.warm)  # compiled before the flight, not during it
-    starts = mirror.start_positions()
     fleet = Fleet(config, scenario_origin, log)
     flying = False
     try:
         fleet.event("connect", endpoints=[a.text for a in config.endpoints])
         fleet.wait_until(lambda: all(l.sysid is not None for l in fleet.links), "a heartbeat from every vehicle", config.connect_timeout_s, wall=True,
                          fix="start PX4 SITL (or python -m defoneos_mava.sitl --vehicles N) and check the ports: vehicle i sends to 14540+i")
+        # Compile the episode's steps and the policy now, on the ground: compiling at the first
+        # decisions would leave the vehicles flying the first command for as long as XLA takes.
+        mirror = Mirror(env, params, config.seed, config.episode)
+        policy.decide(mirror.state), policy.decide(mirror.warm)
+        starts = mirror.start_positions()
         fleet.wait_until(fleet.has_telemetry, "position and attitude telemetry from every vehicle", config.connect_timeout_s, wall=True)
         home_alt = fleet.links[0].latest["GLOBAL_POSITION_INT"].alt / 1000.0 - fleet.links[0].latest["GLOBAL_POSITION_INT"].relative_alt / 1000.0
         fleet.origin = GeoOrigin(scenario_origin.lat, scenario_origin.lon, home_alt)  # scenario altitudes are above this ground

@@ -84,9 +84,8 @@ class Mirror:
         self.state: EnvState = self.fns.reset(k_reset, params)
         self._last_vel: np.ndarray | None = None
         self.warm = self.fns.advance(self.state, self.state.sim)  # a later state, for warm-ups
-        # Compile now, for the reset state and for the later ones (their types can differ
-        # in weak typing): compiling at the first decisions would leave the vehicles flying
-        # the first command for as long as XLA takes.
+        # Compile now, for the reset state and for the later ones (their types can differ in
+        # weak typing), rather than at the first decisions of a flight.
         jax.block_until_ready(self.fns.advance(self.warm, self.warm.sim))
 
     def start_positions(self) -> np.ndarray:

@@ -92,7 +92,10 @@ class Px4Params:
     OFFBOARD_MIN_RATE_HZ: float = 2.0  # a stream slower than this is not proof of life
     MIS_TAKEOFF_ALT: float = 2.5  # m, when NAV_TAKEOFF gives no altitude
     MPC_TKO_SPEED: float = 1.5  # m/s climb in takeoff
-    MPC_LAND_SPEED: float = 0.7  # m/s descent in land
+    MPC_LAND_SPEED: float = 0.7  # m/s descent in land, below MPC_LAND_ALT2
+    MPC_Z_V_AUTO_DN: float = 1.5  # m/s descent in land, above MPC_LAND_ALT1
+    MPC_LAND_ALT1: float = 10.0  # m: between ALT1 and ALT2 the descent slows linearly
+    MPC_LAND_ALT2: float = 5.0
     MPC_XY_P: float = 0.95  # position gain of Hold, 1/s
     MPC_Z_P: float = 1.0
     MPC_XY_VEL_MAX: float = 12.0  # m/s, Hold's horizontal speed limit

@@ -88,6 +88,16 @@ def yaw_rate_for(sp: VelocitySetpoint, current_yaw: float, p: px4.Px4Params = px
     return float(np.clip(rate, -p.MPC_YAWRAUTO_MAX, p.MPC_YAWRAUTO_MAX))
 
 
+def land_speed(height: float, p: px4.Px4Params = px4.PX4_PARAMS) -> float:
+    """PX4's landing descent rate at ``height`` m over home: fast high up, slow near the ground."""
+    if height >= p.MPC_LAND_ALT1:
+        return p.MPC_Z_V_AUTO_DN
+    if height <= p.MPC_LAND_ALT2:
+        return p.MPC_LAND_SPEED
+    f = (height - p.MPC_LAND_ALT2) / (p.MPC_LAND_ALT1 - p.MPC_LAND_ALT2)
+    return p.MPC_LAND_SPEED + f * (p.MPC_Z_V_AUTO_DN - p.MPC_LAND_SPEED)
+
+
 def hold_velocity(target: np.ndarray, pos: np.ndarray, p: px4.Px4Params = px4.PX4_PARAMS, vz_limit: float | None = None) -> np.ndarray:
     """The velocity that brings ``pos`` to ``target``: PX4's position loop (P gains, limits)."""
     err = target - pos
@@ -272,7 +282,7 @@ class Vehicle:
             cmd = np.r_[hold_velocity(self.takeoff_target, kin.pos, p, vz_limit=p.MPC_TKO_SPEED), 0.0]
         elif self.mode is FlightMode.LAND:
             target = self.hold_target if self.hold_target is not None else kin.pos
-            cmd = np.r_[hold_velocity(target, kin.pos, p)[:2], p.MPC_LAND_SPEED, 0.0]
+            cmd = np.r_[hold_velocity(target, kin.pos, p)[:2], land_speed(self.home[2] - kin.pos[2], p), 0.0]
         elif self.landed:
             cmd = np.array([0.0, 0.0, p.MPC_LAND_SPEED, 0.0])  # idle on the ground: press down
         else:
