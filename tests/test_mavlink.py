@@ -132,8 +132,8 @@ def test_offboard_loss_failsafe_rule():
 def test_heartbeat_fields_and_rate(world):
     c = world.clients[0]
     beats = []
-    end = time.monotonic() + world.wall(3.2)
-    while time.monotonic() < end:
+    until = world.endpoint.now + 3.2  # vehicle seconds, however busy the host
+    while world.endpoint.now < until:
         c.poll(0.02)
         beats += [m for m in c.inbox if m.get_type() == "HEARTBEAT"]
         c.inbox.clear()
@@ -195,7 +195,7 @@ def test_offboard_refused_without_setpoints_then_accepted_and_flies_local_ned(wo
     lost_at = world.endpoint.now
     hb = c.wait_for("HEARTBEAT", timeout=world.wall(3) + 2, predicate=lambda m: px4.decode_custom_mode(m.custom_mode) == (4, 3))
     held_at = world.endpoint.now
-    assert 1.0 <= held_at - lost_at <= 2.2  # 1 s, plus up to one heartbeat period to see it
+    assert 0.9 <= held_at - lost_at <= 2.2  # 1 s from the last setpoint, plus up to one heartbeat period to see it
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     world.sleep(3.0)
     lp = c.wait_for("LOCAL_POSITION_NED")
@@ -416,3 +416,90 @@ def test_adapter_reports_a_lost_link(tmp_path, capsys):
         w.close()
     assert exit_info.value.code == 2
     assert "lost the link to vehicle 0 (sysid 1)" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_adapter_flies_a_trained_formation_policy(tmp_path):
+    """A formation policy trained here at smoke size with the project's learner (``train``),
+    flown from its stage checkpoint by the adapter on two endpoint vehicles, and compared with
+    the same seeded episode in the JAX env. A policy this small has learned little, so the
+    bound is on the comparison, not on the mission."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    from defoneos_mava import fly
+
+    root = Path(__file__).resolve().parents[1]
+    curriculum = tmp_path / "tiny-formation.yaml"
+    curriculum.write_text(textwrap.dedent("""
+        name: tiny-formation
+        stages:
+          - id: f1
+            env: formation-v0
+            episodes: 64
+            success_threshold: 0.01
+            eval_episodes: 10
+            init_from: null
+            overrides:
+              learner: {num_worlds: 8, rollout_len: 16, updates_per_chunk: 2, epochs: 1, minibatches: 2, actor_hidden: [32, 32], critic_hidden: [32, 32]}
+              env: {episode_ticks: 100}
+    """).lstrip())
+    run = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "defoneos_mava.train", "--curriculum", str(curriculum), "--output", str(run), "--no-progress"],
+                          capture_output=True, text=True, timeout=1200, env={**os.environ, "JAX_PLATFORMS": "cpu"}, cwd=root)
+    stage = run / "stages" / "f1.npz"
+    assert stage.exists(), done.stderr[-2000:]
+    w = Running(2, speed=2.0)
+    try:
+        for c in w.clients:
+            c.close()
+        endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
+        summary = fly.main(["--policy", str(stage), "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints,
+                            "--episode", str(FORMATION_EPISODE), "--max-seconds", "10", "--log", str(tmp_path / "trained.mcap"), "--compare", "--connect-timeout", "120"])
+    finally:
+        w.close()
+    print(summary)
+    assert summary["mission"]["steps"] > 0
+    assert summary["jax_reference"]["rms_position_difference_m"] < 5.0
+    assert all(not v.armed for v in w.endpoint.vehicles)
+
+
+def test_cli_mistakes_are_one_line_errors(tmp_path, capsys):
+    from defoneos_mava import fly, sitl
+
+    for argv in (["--vehicles", "0"], ["--origin", "north,south"], ["--speed-factor", "0"]):
+        with pytest.raises(SystemExit) as exit_info:
+            sitl.main(argv)
+        assert exit_info.value.code == 2
+    with pytest.raises(SystemExit) as exit_info:
+        fly.main(["--policy", str(tmp_path / "missing.npz"), "--scenario", str(FORMATION_PAIR), "--vehicles", "2"])
+    assert exit_info.value.code == 2
+    with pytest.raises(SystemExit) as exit_info:
+        fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", "tcp:localhost:1,udpin::2"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("error: ") == 5 and "Traceback" not in err
+    assert "--speed-factor" in err and "no such policy file" in err and "cannot read endpoint 'tcp:localhost:1'" in err
+
+
+@pytest.mark.slow
+def test_sitl_command_serves_heartbeats():
+    import os
+    import subprocess
+    import sys
+
+    base = free_port_block(2)
+    client = Client(base + 1, base)
+    proc = subprocess.Popen([sys.executable, "-m", "defoneos_mava.sitl", "--vehicles", "1", "--speed-factor", "2", "--duration", "60",
+                             "--vehicle-port-base", str(base), "--offboard-port-base", str(base + 1)],
+                            env={**os.environ, "JAX_PLATFORMS": "cpu"}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        hb = client.wait_for("HEARTBEAT", timeout=120)
+        assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.get_srcSystem() == 1
+        assert client.command(px4.CMD_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        client.close()
