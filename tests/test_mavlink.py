@@ -503,3 +503,42 @@ def test_sitl_command_serves_heartbeats():
         proc.terminate()
         proc.wait(timeout=30)
         client.close()
+
+
+def test_onnx_policy_reads_obs_and_agent_index_and_gives_m_per_s(tmp_path):
+    """The ONNX path of the adapter on a hand-built graph with export_onnx's interface."""
+    from types import SimpleNamespace
+
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from defoneos_mava.errors import UserError
+    from defoneos_mava.mavlink.adapter import BOUNDS, load_policy
+
+    obs_dim, n = 120, 2
+    w = np.zeros((obs_dim, 4), np.float32)
+    w[0, 0] = 1.0  # action x follows obs slot 0
+    slot = np.array([[0.0, 0.5, 0.0, 0.0], [0.0, -0.5, 0.0, 0.0]] + [[0.0] * 4] * 14, np.float32)
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["obs", "w"], ["a"]), helper.make_node("Gather", ["slot", "agent_index"], ["b"], axis=0),
+         helper.make_node("Add", ["a", "b"], ["c"]), helper.make_node("Tanh", ["c"], ["t"]), helper.make_node("Mul", ["t", "bounds"], ["action"])],
+        "policy",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", obs_dim]), helper.make_tensor_value_info("agent_index", TensorProto.INT64, ["batch"])],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", 4])],
+        [numpy_helper.from_array(w, "w"), numpy_helper.from_array(slot, "slot"), numpy_helper.from_array(BOUNDS.astype(np.float32), "bounds")],
+    )
+    path = tmp_path / "policy.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    env = SimpleNamespace(obs_size=obs_dim, n_agents=n)
+    policy = load_policy(str(path), env)
+    view = np.zeros((n, obs_dim), np.float32)
+    view[0, 0] = 0.2
+    state = SimpleNamespace(obs=SimpleNamespace(agents_view=view, action_mask=np.array([True, False])))
+    action = policy.decide(state)
+    np.testing.assert_allclose(action[0], [math.tanh(0.2) * 15.0, math.tanh(0.5) * 15.0, 0.0, 0.0], rtol=1e-5)
+    np.testing.assert_allclose(action[1], 0.0)  # a masked agent commands nothing, as in the env
+    with pytest.raises(UserError, match="observation values"):
+        load_policy(str(path), SimpleNamespace(obs_size=200, n_agents=n))
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(UserError, match="not a readable ONNX model"):
+        load_policy(str(tmp_path / "junk.onnx"), env)

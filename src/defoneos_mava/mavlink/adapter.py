@@ -238,10 +238,12 @@ class Fleet:
 
     # -- commands -------------------------------------------------------------------------------
 
-    def command_all(self, what: str, command: int, params_for: Callable[[int], tuple[float, ...]], *, fix: str) -> None:
-        """Send ``command`` to every vehicle and insist each accepts it."""
+    def command_all(self, what: str, command: int, params_for: Callable[[int], tuple[float, ...]], *, fix: str, only: list[int] | None = None) -> None:
+        """Send ``command`` to every vehicle (or those in ``only``) and insist each accepts it."""
         pending = {}
         for i, link in enumerate(self.links):
+            if only is not None and i not in only:
+                continue
             link.acks.clear()
             link.send_command(command, *params_for(i))
             pending[i] = time.monotonic()
@@ -380,14 +382,17 @@ def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config
 
 
 def _land(fleet: Fleet, config: FlyConfig) -> None:
-    fleet.command_all("landing", px4.CMD_NAV_LAND, lambda i: (), fix="land the vehicles by hand (QGroundControl) and check their STATUSTEXT")
+    # A vehicle the policy already put on the ground is not flying: PX4 refuses to land it.
+    airborne = [i for i, l in enumerate(fleet.links) if l.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND]
+    if airborne:
+        fleet.command_all("landing", px4.CMD_NAV_LAND, lambda i: (), fix="land the vehicles by hand (QGroundControl) and check their STATUSTEXT", only=airborne)
     fleet.streaming = False
-    fleet.event("land")
+    fleet.event("land", vehicles=airborne)
     on_ground = lambda: all(l.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND for l in fleet.links)
     fleet.wait_until(on_ground, "landing", config.phase_timeout_s)
     # PX4 disarms by itself a moment after landing (COM_DISARM_LAND); ask, should it not.
     try:
         fleet.wait_until(lambda: not any(l.armed for l in fleet.links), "the automatic disarm", 2 * px4.PX4_PARAMS.COM_DISARM_LAND + 2.0)
     except UserError:
-        fleet.command_all("disarming", px4.CMD_ARM_DISARM, lambda i: (0.0,), fix="disarm the vehicles by hand")
+        fleet.command_all("disarming", px4.CMD_ARM_DISARM, lambda i: (0.0,), fix="disarm the vehicles by hand", only=[i for i, l in enumerate(fleet.links) if l.armed])
     fleet.event("disarmed")

@@ -9,8 +9,9 @@ each decision the drones' state comes from the vehicles instead of the simulator
 Approximations (docs/px4-sitl.md lists them too): the acceleration a drone "feels" is the
 finite difference of its reported velocity over the decision period (PX4's estimator would
 give the filtered specific force); gyro and accelerometer biases are zero (telemetry reports
-estimates, not raw sensors); ``crashed`` stays as reset left it (the adapter watches the
-vehicles themselves); rotor speeds and controller integrators are not reported and are left as reset made them (no
+estimates, not raw sensors); ``crashed`` comes from the simulator's own rules applied to the
+reported drones (``with_crashes``: overlapping spheres, or reaching the ground while the last
+two reports descend faster than the crash speed); rotor speeds and controller integrators are not reported and are left as reset made them (no
 observation slot reads them).
 """
 
@@ -25,6 +26,7 @@ import numpy as np
 
 from ..envs.core import TICK_S, EnvParams, EnvState, SwarmEnv
 from ..sim import simulator as sim
+from ..sim.collision import collisions
 from ..sim.state import DroneState
 from ..struct import replace
 
@@ -47,11 +49,27 @@ def episode_keys(seed: int, episode: int) -> tuple[jax.Array, jax.Array]:
     return k_reset, k_policy
 
 
+GROUND_CONTACT_M = 0.1  # a reported height this close to the ground counts as touching it
+
+
 @functools.lru_cache(maxsize=8)
 def episode_functions(env: SwarmEnv) -> "EpisodeFunctions":
     """The jitted pieces of an episode, compiled once per env (the env's step is heavy to
     compile on a CPU, and the mirror and the JAX reference share every piece)."""
     return EpisodeFunctions(env)
+
+
+def with_crashes(state: EnvState, drones: DroneState) -> DroneState:
+    """The simulator's crash rules applied to reported drones (the sticky flag the env ends an
+    episode on): spheres of two drones overlapping, or meeting the ground faster than the
+    airframe's crash speed."""
+    af = state.sim_params.airframe
+    hit = collisions(drones.pos, af.collision_radius, jnp.ones_like(drones.crashed))
+    # The ground stops a drone between two reports, so the descent rate that counts is the
+    # larger of this report's and the previous one's (``state.sim`` holds the previous report).
+    sink = jnp.maximum(drones.vel[:, 2], state.sim.vel[:, 2])
+    impact = (drones.pos[:, 2] > -GROUND_CONTACT_M) & (sink > af.crash_speed)
+    return replace(drones, crashed=state.sim.crashed | hit | impact)
 
 
 class EpisodeFunctions:
@@ -63,6 +81,7 @@ class EpisodeFunctions:
         self.env = env
         self.reset = jax.jit(env.reset)
         self.advance = jax.jit(lambda state, drones: env.advance(state, drones))
+        self.advance_reported = jax.jit(lambda state, drones: env.advance(state, with_crashes(state, drones)))
         sim_step = sim.make_step(env.sim_config)
 
         def physics(state: EnvState, command: jax.Array) -> DroneState:
@@ -83,10 +102,10 @@ class Mirror:
         k_reset, _ = episode_keys(seed, episode)
         self.state: EnvState = self.fns.reset(k_reset, params)
         self._last_vel: np.ndarray | None = None
-        self.warm = self.fns.advance(self.state, self.state.sim)  # a later state, for warm-ups
+        self.warm = self.fns.advance_reported(self.state, self.state.sim)  # a later state, for warm-ups
         # Compile now, for the reset state and for the later ones (their types can differ in
         # weak typing), rather than at the first decisions of a flight.
-        jax.block_until_ready(self.fns.advance(self.warm, self.warm.sim))
+        jax.block_until_ready(self.fns.advance_reported(self.warm, self.warm.sim))
 
     def start_positions(self) -> np.ndarray:
         """(N, 3) where the episode starts each drone, mission NED."""
@@ -102,7 +121,7 @@ class Mirror:
         self._last_vel = t.vel
         f = lambda a: jnp.asarray(a, jnp.float32)
         drones = replace(self.state.sim, pos=f(t.pos), vel=f(t.vel), quat=f(t.quat), omega=f(t.omega), accel=f(accel), voltage=f(t.voltage), soc=f(t.soc))
-        self.state = self.fns.advance(self.state, drones)
+        self.state = self.fns.advance_reported(self.state, drones)
         return self.state
 
     @property

@@ -263,7 +263,8 @@ class Vehicle:
             self.hold_target = self.takeoff_target.copy()
             self.mode = FlightMode.HOLD
         if self.armed and self.landed:
-            if self.took_off and self.mode is FlightMode.LAND and now - self.landed_since > self.params.COM_DISARM_LAND:
+            # PX4 disarms a vehicle that has flown and sat on the ground for COM_DISARM_LAND, in any mode.
+            if self.took_off and now - self.landed_since > self.params.COM_DISARM_LAND:
                 self._disarm()
             elif not self.took_off and self.mode is not FlightMode.TAKEOFF and now - self.armed_at > self.params.COM_DISARM_PRFLT:
                 self._disarm()
