@@ -1,6 +1,9 @@
 """``python -m defoneos_mava.train``: train a shared MAPPO policy through a YAML curriculum,
 stage by stage, gated on evaluation. Exit status: 0 every stage passed; 2 a user error (bad
-file, bad flag, nothing to resume); 3 a stage failed its gate; 4 training diverged (NaN/Inf)."""
+file, bad flag, nothing to resume); 3 a stage failed its gate; 4 training diverged (NaN/Inf).
+
+``--distributed``: one process per host, joined through ``jax.distributed.initialize`` from
+DEFONEOS_COORDINATOR, DEFONEOS_NUM_PROCESSES and DEFONEOS_PROCESS_ID (``distributed.py``)."""
 
 from __future__ import annotations
 
@@ -28,12 +31,22 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--audit-key", type=Path, default=None, help="Ed25519 private key that signs the audit log (python -m defoneos_mava.audit keygen); default: a run-local key in RUN/audit/keys/, which proves integrity, not authorship")
     p.add_argument("--rewards", type=Path, default=None, help="reward registry file (default: rewards/registry.yaml); re-read between chunks when it changes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
+    p.add_argument(
+        "--distributed", action="store_true",
+        help="one of several processes (one per host): join through jax.distributed.initialize from DEFONEOS_COORDINATOR (host:port of process 0), "
+        "DEFONEOS_NUM_PROCESSES and DEFONEOS_PROCESS_ID; the learner spans every process's devices and only process 0 writes --output",
+    )
     return p
 
 
 @exit_on_user_error
 def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
+    if args.distributed:
+        # Before anything touches a JAX device: the device list is fixed at first use.
+        from .distributed import group_from_env, initialize
+
+        initialize(group_from_env())
     # Compiled executables are kept between runs (a re-run of a stage skips most of the compile).
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path.home() / ".cache" / "defoneos-mava" / "xla"))
     # Imported here so that --help answers without loading JAX.

@@ -37,6 +37,11 @@ class Reweight:
     changes: dict[str, list[float]] = dataclasses.field(default_factory=dict)
     program: RewardProgram | None = None
     message: str = ""
+    digest: str = ""  # the registry's digest where ``program`` is left off (broadcast to other processes)
+
+    @property
+    def registry_digest(self) -> str:
+        return self.program.registry_digest if self.program is not None else self.digest
 
 
 @dataclasses.dataclass

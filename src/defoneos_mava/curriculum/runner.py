@@ -17,6 +17,10 @@ networks), ``metrics.jsonl``, ``tensorboard/``, ``results.json``, ``report.md``,
 ``audit/`` (the signed audit log: one record per chunk, per gate attempt and per change of reward
 weights; ``audit/keys/`` holds the run-local key when no ``--audit-key`` is given).
 
+Several processes (``--distributed``, ``distributed.py``): every process runs this same loop in
+step; only process 0 (``ctx.writer``) touches the run folder, and what the others need from it
+(a checkpoint, an earlier stage's networks, re-read reward weights) it reads and broadcasts.
+
 Reward weights: the stage's env is built over ``--rewards`` (default the project registry);
 between chunks a changed file's new weights go into the running state without a recompile
 (``reweight``).
@@ -37,6 +41,7 @@ import numpy as np
 import pydantic
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+from .. import distributed
 from ..envs.core import TICK_S
 from ..audit import AuditLog
 from ..errors import UserError
@@ -114,7 +119,8 @@ class RunContext:
     log: MetricsLog
     results: list[dict]
     tb_step: int = 0
-    audit: AuditLog | None = None
+    audit: AuditLog | None = None  # None on processes other than the writer
+    writer: bool = True  # this process owns the run folder (process 0)
 
     @property
     def registry_path(self) -> Path:
@@ -134,24 +140,17 @@ def run(options: RunOptions) -> list[dict]:
         raise UserError("reward registry file not found", file=options.rewards, field="--rewards", fix="pass a registry YAML file (see rewards/registry.yaml), or leave --rewards out for the project's")
     out = options.output
     run_info = _run_identity(options, curriculum, stages, seed)
-    latest = out / "checkpoints" / "latest.npz"
-    if options.resume:
-        _check_resumable(out, run_info)
-        doc = ckpt.read_document(latest) if latest.exists() else None
-    else:
-        if (out / "run.json").exists():
-            raise UserError("the output folder already holds a run", file=out, fix="pass --resume to continue it, or choose another --output")
-        out.mkdir(parents=True, exist_ok=True)
-        ckpt.atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2).encode())
-        doc = None
+    writer = distributed.is_writer()
+    doc = distributed.from_writer(lambda: _open_run_folder(options, run_info))
     ctx = RunContext(
         curriculum=curriculum, options=options, seed=seed, run=run_info,
-        log=MetricsLog(out, offset=doc["jsonl_offset"] if doc else None, purge_step=doc["tb_step"] if doc else None),
-        results=list(doc["results"]) if doc else [], tb_step=doc["tb_step"] if doc else 0,
+        log=MetricsLog(out, offset=doc["jsonl_offset"] if doc else None, purge_step=doc["tb_step"] if doc else None) if writer else NoMetricsLog(),
+        results=list(doc["results"]) if doc else [], tb_step=doc["tb_step"] if doc else 0, writer=writer,
     )
     try:
-        ctx.audit = open_log(out, run_info, options.audit_key, resume=options.resume)
-        if options.resume:
+        if writer:
+            ctx.audit = open_log(out, run_info, options.audit_key, resume=options.resume)
+        if options.resume and ctx.audit is not None:
             ctx.audit.append({"kind": "resume", "stage_index": doc["stage_index"] if doc else 0, "chunk": doc["progress"]["chunk"] if doc and doc.get("in_stage") else 0})
             ctx.audit.checkpoint()
         first = doc["stage_index"] if doc else 0
@@ -159,20 +158,50 @@ def run(options: RunOptions) -> list[dict]:
             resume_doc = doc if (doc and index == doc["stage_index"] and doc.get("in_stage")) else None
             result = run_stage(ctx, stages, index, resume_doc)
             ctx.results.append(result)
-            ckpt.atomic_write_bytes(out / "results.json", json.dumps({"run": run_info, "results": ctx.results}, indent=2).encode())
+            if writer:
+                ckpt.atomic_write_bytes(out / "results.json", json.dumps({"run": run_info, "results": ctx.results}, indent=2).encode())
             if not result["passed"]:
-                write_report(out, run_info, ctx.results)
+                if writer:
+                    write_report(out, run_info, ctx.results)
                 raise StageFailed(
                     f"stage {result['id']} did not pass its gate after {result['episodes']:,} episodes (budget plus extra budget): "
                     f"{result['gate_summary']}. The run stops here; report: {out / 'report.md'}"
                 )
             _save_between_stages(ctx, index + 1)
-        write_report(out, run_info, ctx.results)
+        if writer:
+            write_report(out, run_info, ctx.results)
         return ctx.results
     finally:
         if ctx.audit is not None:
             ctx.audit.close()
         ctx.log.close()
+
+
+def _open_run_folder(options: RunOptions, run_info: dict) -> dict | None:
+    """The writer's side of opening the run folder: check a resume (returns the latest
+    checkpoint's document, if any) or start a fresh folder with its run.json (returns None)."""
+    out = options.output
+    latest = out / "checkpoints" / "latest.npz"
+    if options.resume:
+        _check_resumable(out, run_info)
+        return ckpt.read_document(latest) if latest.exists() else None
+    if (out / "run.json").exists():
+        raise UserError("the output folder already holds a run", file=out, fix="pass --resume to continue it, or choose another --output")
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt.atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2).encode())
+    return None
+
+
+class NoMetricsLog:
+    """What processes other than the writer log to: nothing (``MetricsLog``'s interface)."""
+
+    offset = 0
+
+    def write(self, record: dict, step: int, scalars: dict | None = None) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict | None) -> dict:
@@ -183,7 +212,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
     built = build_stage_env(stage.env, stage.overrides.env, file, registry_path=ctx.registry_path, rewards=stage.rewards)
     env, env_params = built.env, built.params
     config = _learner_config(opts.preset, stage, file)
-    learner = make_learner(config, env, env_params, devices=_devices(config))
+    learner = make_learner(config, env, env_params, devices=_devices(config, file, stage.id))
     stage_key = jax.random.fold_in(jax.random.PRNGKey(ctx.seed), [s.id for s in ctx.curriculum.stages].index(stage.id))
     evaluate = make_evaluator(env, env_params, stage.eval_episodes, digests=True)
     audit = _stage_audit(ctx, stage, built, config)
@@ -193,7 +222,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
 
     if resume_doc is not None:
         state, pool, prog = _restore(ctx, learner, resume_doc)
-        state = _weights_from_file(stage, state, env_params)
+        state = learner.place(_weights_from_file(stage, state, env_params))
         note = resume_doc["note"]
     else:
         state = learner.init(jax.random.fold_in(stage_key, 0))
@@ -202,12 +231,12 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
         if pool is not None:
             pool.add(state.actor, "start")
             prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, 0))
-            state = replace(state, opponents=pool.stacked(prog.opponents))
+        state = learner.place(replace(state, opponents=pool.stacked(prog.opponents)) if pool is not None else state)
 
     prog.wall_s += time.perf_counter() - setup_started  # building, compiling init, transfer
     every = opts.checkpoint_every or CHECKPOINT_EVERY[opts.preset]
     gate: GateResult | None = None
-    with _progress_bar(opts.progress) as bar:
+    with _progress_bar(opts.progress and ctx.writer) as bar:
         task = bar.add_task(stage.id, total=prog.budget, completed=prog.episodes, stage=stage.id, updates=0, rate="-", success="-")
         while True:
             if prog.episodes >= prog.budget:
@@ -232,17 +261,17 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
             prog.wall_s += seconds
             prog.world_steps += config.updates_per_chunk * config.rollout_len * config.num_worlds
             success = _log_chunk(ctx, stage, prog, metrics, seconds, learner, agents)
-            _audit(ctx, audit, audit.chunk_body(chunk=prog.chunk, first_episode=first_episode, metrics=metrics, parameters=ckpt.tree_digest(state.actor)))
+            _audit(ctx, audit, audit.chunk_body(chunk=prog.chunk, first_episode=first_episode, metrics=metrics, parameters=ckpt.tree_digest(distributed.to_host(state.actor))))
             for body in audit.episode_batches(chunk=prog.chunk, first_episode=first_episode, log=metrics["episode_log"]):
                 _audit(ctx, audit, body)
             if opts.between_chunks is not None:
                 opts.between_chunks(stage.id, prog.chunk, learner)
-            change = watcher.poll()
+            change = distributed.from_writer(lambda: _shareable(watcher.poll()))
             if change is not None:
                 state, env_params = _apply_reweight(ctx, stage, prog, change, state, env_params, audit)
             if pool is not None:
                 _selfplay_bookkeeping(ctx, index, prog, pool, metrics, state, config)
-                state = replace(state, opponents=pool.stacked(prog.opponents))
+                state = learner.place(replace(state, opponents=pool.stacked(prog.opponents)))
             bar.update(task, completed=min(prog.episodes, prog.budget), updates=int(state.updates), rate=f"{learner.agent_steps_per_chunk() / seconds:.3g}", success=f"{success:.2f}")
             if _gate_due(prog, stage, config):
                 gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
@@ -252,7 +281,9 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
                 _save_in_stage(ctx, index, learner, state, pool, prog, note)
 
     assert gate is not None
-    ckpt.save(opts.output / "stages" / f"{stage.id}.npz", _networks(state), {"stage": stage.id, "gate": dataclasses.asdict(gate), "bft_council": stage.bft_council})
+    networks = _networks(state)
+    if ctx.writer:
+        ckpt.save(opts.output / "stages" / f"{stage.id}.npz", networks, {"stage": stage.id, "gate": dataclasses.asdict(gate), "bft_council": stage.bft_council})
     steps = prog.world_steps * agents
     return {
         "id": stage.id, "env": stage.env, "passed": gate.passed, "episodes": prog.episodes, "world_steps": prog.world_steps,
@@ -294,7 +325,10 @@ def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, 
     t0 = time.perf_counter()
     stage_index = [s.id for s in ctx.curriculum.stages].index(stage.id)
     key = gate_key(ctx.seed, stage_index, prog.attempts)
-    ev = jax.device_get(evaluate(state.actor, key, env_params))  # env_params: with any re-read reward weights
+    # The actor as host arrays: each process evaluates on its own first device (across processes
+    # the same episodes, so every process reaches the same verdict without a broadcast).
+    actor = distributed.to_host(state.actor)
+    ev = jax.device_get(evaluate(actor, key, env_params))  # env_params: with any re-read reward weights
     final = ev.final
     gate = judge(
         final.success, final.metrics["return"], np.asarray(final.step) * TICK_S, final.metrics["hard_stops"], final.metrics["crashes"],
@@ -303,10 +337,21 @@ def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, 
     attempt_key = prog.attempts
     prog.attempts += 1
     prog.window_episodes = prog.window_successes = 0
+    networks = _networks(state)
+    if ctx.writer:
+        _record_gate(ctx, stage, prog, audit, gate, ev, networks, env_params, stage_index, attempt_key)
+    prog.wall_s += time.perf_counter() - t0
+    print(f"[{stage.id}] gate attempt {prog.attempts} after {prog.episodes:,} episodes: {gate.summary()}", flush=True)
+    return gate
+
+
+def _record_gate(ctx: RunContext, stage: Stage, prog: StageProgress, audit: StageAudit, gate: GateResult, ev, networks: dict, env_params, stage_index: int, attempt_key: int) -> None:
+    """The writer's part of a gate attempt: the flown actor's file, the metrics line and the
+    audit record with everything replay needs."""
+    final = ev.final
     actor_file = gate_actor_file(ctx.options.output, stage.id, prog.attempts)
     # Saved like a stage file (networks and document), so the same loaders read it.
-    networks_digest = ckpt.save(actor_file, _networks(state), {"stage": stage.id, "attempt": prog.attempts, "bft_council": stage.bft_council})
-    prog.wall_s += time.perf_counter() - t0
+    networks_digest = ckpt.save(actor_file, networks, {"stage": stage.id, "attempt": prog.attempts, "bft_council": stage.bft_council})
     record = {"kind": "gate", "stage": stage.id, "attempt": prog.attempts, "stage_episodes": prog.episodes, **dataclasses.asdict(gate)}
     ctx.log.write(record, ctx.tb_step, {f"{stage.id}/gate_lower_bound": gate.lower_bound, f"{stage.id}/gate_success": gate.success_rate})
     replay = {
@@ -319,14 +364,13 @@ def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, 
             for i, d in enumerate(trajectory.digest_hex(ev.digests))
         ],
     }
-    _audit(ctx, audit, audit.gate_body(attempt=prog.attempts, stage_episodes=prog.episodes, gate=dataclasses.asdict(gate), parameters=ckpt.tree_digest(state.actor), replay=replay))
-    print(f"[{stage.id}] gate attempt {prog.attempts} after {prog.episodes:,} episodes: {gate.summary()}", flush=True)
-    return gate
+    _audit(ctx, audit, audit.gate_body(attempt=prog.attempts, stage_episodes=prog.episodes, gate=dataclasses.asdict(gate), parameters=ckpt.tree_digest(networks["actor"]), replay=replay))
 
 
 def _networks(state: LearnerState) -> dict:
-    """What a stage file (and a gate attempt's file) holds: the networks, not the optimiser."""
-    return {"actor": state.actor, "critic": state.critic, "value_norm": state.value_norm}
+    """What a stage file (and a gate attempt's file) holds: the networks, not the optimiser
+    (host arrays; a collective across processes, so every process calls it)."""
+    return distributed.to_host({"actor": state.actor, "critic": state.critic, "value_norm": state.value_norm})
 
 
 def _file_sha256(path: Path) -> str:
@@ -365,16 +409,7 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
     observation grew; the critic (and its value normalisation) only if its input is unchanged."""
     if stage.init_from is None:
         return state, "Started from freshly initialised networks."
-    folders = [ctx.options.output] + ([ctx.options.from_run] if ctx.options.from_run else [])
-    candidates = [f / "stages" / f"{stage.init_from}.npz" for f in folders]
-    path = next((p for p in candidates if p.exists()), None)
-    if path is None:
-        raise UserError(
-            f"stage {stage.id} starts from {stage.init_from}, which has no final networks in {' or '.join(str(c.parent) for c in candidates)}",
-            file=ctx.options.curriculum, field="init_from",
-            fix=f"run {stage.init_from} first (add it to --stages), or name a run that finished it with --from-run",
-        )
-    prev, _ = ckpt.load(path, stage_file_template(path))
+    path, prev = distributed.from_writer(lambda: _read_init_from(ctx, stage))
     actor = prev["actor"]
     old_in = nets.input_size(actor)
     if old_in > learner.actor_input_size:
@@ -392,6 +427,21 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
     note = f"Started from {stage.init_from}'s actor{origin}" + (f" (first layer widened from {old_in} to {learner.actor_input_size} inputs with zero weights)" if widened else "")
     note += " and critic." if same_critic else "; fresh critic (its input, the global state, changed size)."
     return state, note
+
+
+def _read_init_from(ctx: RunContext, stage: Stage) -> tuple[Path, dict]:
+    """The ``init_from`` stage's file (this run's, else ``--from-run``'s) and its networks."""
+    folders = [ctx.options.output] + ([ctx.options.from_run] if ctx.options.from_run else [])
+    candidates = [f / "stages" / f"{stage.init_from}.npz" for f in folders]
+    path = next((p for p in candidates if p.exists()), None)
+    if path is None:
+        raise UserError(
+            f"stage {stage.id} starts from {stage.init_from}, which has no final networks in {' or '.join(str(c.parent) for c in candidates)}",
+            file=ctx.options.curriculum, field="init_from",
+            fix=f"run {stage.init_from} first (add it to --stages), or name a run that finished it with --from-run",
+        )
+    prev, _ = ckpt.load(path, stage_file_template(path))
+    return path, prev
 
 
 def stage_file_template(path: Path) -> dict:
@@ -430,7 +480,17 @@ def _last_good(out: Path) -> str:
     return "No checkpoint had been written yet in this run; nothing was lost but this stage's training."
 
 
-def _devices(config: PPOConfig) -> list | None:
+def _devices(config: PPOConfig, file: Path, stage_id: str) -> list | None:
+    """The learner's devices: every process's in a multi-process run (the worlds must divide
+    among them, or the processes would train apart); else the local ones when the worlds divide."""
+    if jax.process_count() > 1:
+        devices = jax.devices()
+        if config.num_worlds % len(devices):
+            raise UserError(
+                f"num_worlds ({config.num_worlds}) must be a multiple of the {len(devices)} devices of the {jax.process_count()} processes",
+                file=file, field=f"stages.{stage_id}.overrides.learner.num_worlds", fix=f"use a multiple of {len(devices)} (the full preset's 2048 divides by 8 GPUs x up to 256 hosts)",
+            )
+        return devices
     devices = jax.local_devices()
     return devices if len(devices) > 1 and config.num_worlds % len(devices) == 0 else None
 
@@ -448,10 +508,11 @@ def _stage_audit(ctx: RunContext, stage: Stage, built: StageEnv, config: PPOConf
 
 def _audit(ctx: RunContext, audit: StageAudit, body: dict) -> None:
     """One record, signed at once: a checkpoint per record keeps the unsigned tail at zero (a
-    chunk takes seconds; a signature, microseconds)."""
-    assert ctx.audit is not None
-    ctx.audit.append(body)
-    ctx.audit.checkpoint()
+    chunk takes seconds; a signature, microseconds). Only the writer holds the log; the others
+    count the records so every process reports the same results."""
+    if ctx.audit is not None:
+        ctx.audit.append(body)
+        ctx.audit.checkpoint()
     audit.records += 1
 
 
@@ -464,26 +525,32 @@ def _apply_reweight(ctx: RunContext, stage: Stage, prog: StageProgress, change: 
         record = {"kind": "reward_weights_rejected", "stage": stage.id, "chunk": prog.chunk, "reason": change.message}
     elif change.kind == "structure":
         print(f"{where}: {change.message}", flush=True)
-        record = {"kind": "reward_structure_changed", "stage": stage.id, "chunk": prog.chunk, "registry_sha256": change.program.registry_digest, "note": change.message}
+        record = {"kind": "reward_structure_changed", "stage": stage.id, "chunk": prog.chunk, "registry_sha256": change.registry_digest, "note": change.message}
     else:
         old = state.env.params.reward_weights
         new = _like(jnp.broadcast_to(jnp.asarray(change.weights, old.dtype), old.shape), old)
         state = replace(state, env=replace(state.env, params=replace(state.env.params, reward_weights=new)))
         env_params = replace(env_params, reward_weights=jnp.asarray(change.weights, env_params.reward_weights.dtype))
-        audit.registry_digest = change.program.registry_digest
+        audit.registry_digest = change.registry_digest
         audit.env_params_digest = ckpt.tree_digest(env_params)
-        record = {"kind": "reward_weights", "stage": stage.id, "chunk": prog.chunk, "changes": change.changes, "registry_sha256": change.program.registry_digest}
+        record = {"kind": "reward_weights", "stage": stage.id, "chunk": prog.chunk, "changes": change.changes, "registry_sha256": change.registry_digest}
         print(f"{where}: reward weights re-read from {ctx.registry_path}: {change.changes or 'no weight changed'}", flush=True)
     ctx.log.write(record, ctx.tb_step, {})
     _audit(ctx, audit, plain(record))
     return state, env_params
 
 
+def _shareable(change: Reweight | None) -> Reweight | None:
+    """A poll's result without its compiled program (closures do not pickle), as the writer
+    broadcasts it: the others need only the weights and the registry's digest."""
+    return dataclasses.replace(change, program=None, digest=change.registry_digest) if change is not None else None
+
+
 def _weights_from_file(stage: Stage, state: LearnerState, env_params) -> LearnerState:
     """A resumed stage flies the registry as it is now: if the file changed while the run was
     down, the checkpoint's weights give way to the file's (the audit records' digests say so)."""
     old = state.env.params.reward_weights
-    if np.array_equal(np.asarray(old[0]), np.asarray(env_params.reward_weights)):
+    if np.array_equal(distributed.to_host(old)[0], np.asarray(env_params.reward_weights)):
         return state
     print(f"[{stage.id}] resume: the reward registry changed since the checkpoint; training on its current weights", flush=True)
     new = _like(jnp.broadcast_to(env_params.reward_weights.astype(old.dtype), old.shape), old)
@@ -492,8 +559,14 @@ def _weights_from_file(stage: Stage, state: LearnerState, env_params) -> Learner
 
 def _like(new: jax.Array, old: jax.Array) -> jax.Array:
     """``new`` placed as ``old`` is: jit's cache keys on sharding and on whether an argument is
-    committed to its devices, so a mismatch in either would recompile the chunk."""
-    return jax.device_put(new, old.sharding) if old.committed else new
+    committed to its devices, so a mismatch in either would recompile the chunk. Across
+    processes ``old`` is a global array; each process cuts its own shards from ``new``."""
+    if not old.committed:
+        return new
+    if old.is_fully_addressable:
+        return jax.device_put(new, old.sharding)
+    host = np.asarray(new)
+    return jax.make_array_from_callback(host.shape, old.sharding, lambda index: host[index])
 
 
 # -- checkpoints --------------------------------------------------------------------------------
@@ -505,13 +578,16 @@ def _save_in_stage(ctx: RunContext, index: int, learner: Learner, state: Learner
         "pool": pool.document() if pool is not None else None, "results": ctx.results,
         "jsonl_offset": ctx.log.offset, "tb_step": ctx.tb_step,
     }
-    tree = {"learner": state, "pool": pool.snapshots if pool is not None else []}
-    ckpt.save(ctx.options.output / "checkpoints" / "latest.npz", tree, doc)
+    # Gathered on every process (a collective across processes), written by the writer alone.
+    tree = distributed.to_host({"learner": state, "pool": pool.snapshots if pool is not None else []})
+    if ctx.writer:
+        ckpt.save(ctx.options.output / "checkpoints" / "latest.npz", tree, doc)
 
 
 def _save_between_stages(ctx: RunContext, next_index: int) -> None:
     doc = {"stage_index": next_index, "in_stage": False, "results": ctx.results, "jsonl_offset": ctx.log.offset, "tb_step": ctx.tb_step}
-    ckpt.save(ctx.options.output / "checkpoints" / "latest.npz", {}, doc)
+    if ctx.writer:
+        ckpt.save(ctx.options.output / "checkpoints" / "latest.npz", {}, doc)
 
 
 def _restore(ctx: RunContext, learner: Learner, doc: dict) -> tuple[LearnerState, SnapshotPool | None, StageProgress]:
@@ -519,8 +595,8 @@ def _restore(ctx: RunContext, learner: Learner, doc: dict) -> tuple[LearnerState
     template_state = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), template_state)
     pool_doc = doc.get("pool")
     pool_template = [template_state.actor] * len(pool_doc["names"]) if pool_doc else []
-    tree, _ = ckpt.load(ctx.options.output / "checkpoints" / "latest.npz", {"learner": template_state, "pool": pool_template})
-    state = jax.tree_util.tree_map(jnp.asarray, tree["learner"])
+    tree = distributed.from_writer(lambda: ckpt.load(ctx.options.output / "checkpoints" / "latest.npz", {"learner": template_state, "pool": pool_template})[0])
+    state = jax.tree_util.tree_map(jnp.asarray, tree["learner"]) if jax.process_count() == 1 else learner.place(tree["learner"])
     pool = None
     if pool_doc:
         pool = SnapshotPool(snapshots=list(tree["pool"]), names=list(pool_doc["names"]), ratings=dict(pool_doc["ratings"]), record={k: list(v) for k, v in pool_doc["record"].items()}, capacity=pool_doc["capacity"])
@@ -542,6 +618,7 @@ def _run_identity(options: RunOptions, curriculum: Curriculum, stages: list[Stag
         "from_run": str(options.from_run) if options.from_run else None,
         "rewards": str(options.rewards or default_registry_path()),
         "device": f"{jax.device_count()} x {device.device_kind} ({device.platform})",
+        "processes": jax.process_count(),
         "jax": jax.__version__,
     }
 

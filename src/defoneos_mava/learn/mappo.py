@@ -112,6 +112,10 @@ class Learner:
     init: Callable[[jax.Array], LearnerState]
     update_chunk: Callable[[LearnerState], tuple[LearnerState, dict]]
     adopt: Callable[[LearnerState, dict, dict, ValueNorm], LearnerState]  # start from given networks
+    # Host or single-device arrays into the chunk's layout (a restored checkpoint, adopted
+    # networks, a new opponent stack). Across processes jit cannot place them itself: every
+    # array must already be a global array over the mesh.
+    place: Callable[[LearnerState], LearnerState]
     actor_input_size: int
     critic_input_size: int
 
@@ -154,7 +158,9 @@ def _update_value_norm(vn: ValueNorm, x: jax.Array, w: jax.Array) -> ValueNorm:
 def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, devices: list | None = None) -> Learner:
     """The learner for one stage. With several ``devices`` the worlds are split across them
     (data parallel: each device steps its share of the worlds; XLA all-reduces the gradients);
-    the result is the same computation as on one device, up to float reassociation."""
+    the result is the same computation as on one device, up to float reassociation. The devices
+    may belong to several processes (``jax.devices()`` after ``jax.distributed.initialize``):
+    the state is then one global array per leaf, each process holding its devices' worlds."""
     auto = AutoReset(env)
     c = config
     n, m = env.n_agents, env.n_adversaries
@@ -329,7 +335,7 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
         log = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), log)
         return state, {**stats, **totals, "finite": finite, "episode_log": log}
 
-    init_fn, chunk_fn = jax.jit(init), jax.jit(update_chunk)
+    init_fn, chunk_fn, place = jax.jit(init), jax.jit(update_chunk), lambda state: state
     if devices is not None and len(devices) > 1:
         if c.num_worlds % len(devices):
             raise ValueError(f"num_worlds ({c.num_worlds}) must be a multiple of the {len(devices)} devices")
@@ -337,8 +343,9 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
         shardings = state_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh)
         init_fn = jax.jit(init, out_shardings=shardings)
         chunk_fn = jax.jit(update_chunk, in_shardings=(shardings,), out_shardings=(shardings, NamedSharding(mesh, PartitionSpec())))
+        place = lambda state: place_state(state, shardings)
     return Learner(
-        config=c, env=env, env_params=env_params, init=init_fn, update_chunk=chunk_fn, adopt=adopt,
+        config=c, env=env, env_params=env_params, init=init_fn, update_chunk=chunk_fn, adopt=adopt, place=place,
         actor_input_size=actor_size, critic_input_size=critic_size,
     )
 
@@ -351,6 +358,22 @@ def state_shardings(state: LearnerState, mesh: Mesh) -> LearnerState:
         env=jax.tree_util.tree_map(lambda _: split, state.env),
         digest=split,
     )
+
+
+def place_state(state: LearnerState, shardings: LearnerState) -> LearnerState:
+    """Every leaf as a global array with its sharding. Host data (the same on every process)
+    is cut into this process's shards directly, which needs no communication; a global array
+    laid out otherwise is resharded."""
+
+    def one(x: Any, sharding: NamedSharding) -> jax.Array:
+        if isinstance(x, jax.Array) and x.committed and x.sharding == sharding:
+            return x
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return jax.device_put(x, sharding)
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree_util.tree_map(one, state, shardings)
 
 
 def episode_log(traj: Transition) -> dict:

@@ -1,0 +1,70 @@
+# The curriculum every process reads (all processes must read the same file; it is
+# curricula/counter-drone-v1.yaml verbatim, which tests/test_k8s.py checks). Regenerate with:
+#   kubectl create configmap defoneos-curriculum --from-file=curriculum.yaml=curricula/counter-drone-v1.yaml --dry-run=client -o yaml
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: defoneos-curriculum
+  labels:
+    app.kubernetes.io/name: defoneos-train
+data:
+  curriculum.yaml: |
+    # The brochure's seven-stage counter-UAS curriculum: hover to 16v16 contested airspace.
+    # Budgets are upper bounds: a stage ends as soon as its gate passes. Interception is a
+    # non-kinetic capture throughout.
+    name: counter-drone-v1
+    version: 1.0
+    description: Single-drone hover to 16v16 beyond-visual-range contested airspace.
+    seed: 0
+    stages:
+      - id: s1_hover
+        env: hover-v0
+        description: Hold a point in 8 m/s wind with sensor noise and IMU drift.
+        episodes: 50_000
+        success_threshold: 0.85
+        eval_episodes: 500
+        init_from: null
+      - id: s2_waypoint
+        env: waypoint-v0
+        description: GPS-denied waypoint navigation by landmark bearings.
+        episodes: 80_000
+        success_threshold: 0.85
+        eval_episodes: 500
+        init_from: s1_hover  # transfer the learned hover policy
+      - id: s3_formation
+        env: formation-v0
+        description: Two-drone leader-follower, centralised training and decentralised execution, comms dropout.
+        episodes: 120_000
+        success_threshold: 0.80
+        eval_episodes: 500
+        init_from: s2_waypoint
+      - id: s4_search
+        env: search-v0
+        description: Four-drone area search, false-positive penalty, re-tasking.
+        episodes: 200_000
+        success_threshold: 0.75
+        eval_episodes: 500
+        init_from: s3_formation
+      - id: s5_payload
+        env: payload-v0
+        description: Eight-drone payload delivery against scripted red interceptors, EW jamming, GPS spoofing.
+        episodes: 300_000
+        success_threshold: 0.70
+        eval_episodes: 500
+        init_from: s4_search
+      - id: s6_selfplay
+        env: selfplay-v0
+        description: 8v8 self-play against frozen snapshots; gated against the scripted red team.
+        episodes: 500_000
+        success_threshold: 0.65
+        eval_episodes: 500
+        init_from: s5_payload
+      - id: s7_bvr
+        env: bvr-v0
+        description: 16v16 beyond visual range, identification before capture, ROE hard stops.
+        episodes: 800_000
+        success_threshold: 0.60
+        eval_episodes: 500
+        init_from: s6_selfplay
+        bft_council: required   # quorum of reviewers before export
+        sigil_per_episode: 100  # the brochure's name for audit_every
