@@ -173,18 +173,23 @@ def test_two_processes_train_as_one_process_with_four_devices_and_only_process_0
     port = _free_port()
     started = time.perf_counter()
     group = lambda i: {"DEFONEOS_COORDINATOR": f"localhost:{port}", "DEFONEOS_NUM_PROCESSES": "2", "DEFONEOS_PROCESS_ID": str(i)}
-    procs = {"p0": _start(tmp_path, 2, "p0", group(0)), "p1": _start(tmp_path, 2, "p1", group(1)), "one": _start(tmp_path, 4, "one", {})}
-    try:
-        for proc in procs.values():
-            proc.wait(timeout=900)
-    finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.kill()
+    # The pair first, then the reference: a third process on these two cores would slow one of
+    # the pair more than the other.
+    procs = {}
+    for batch in ({"p0": (2, group(0)), "p1": (2, group(1))}, {"one": (4, {})}):
+        started_batch = {name: _start(tmp_path, devices, name, env) for name, (devices, env) in batch.items()}
+        procs.update(started_batch)
+        try:
+            for proc in started_batch.values():
+                proc.wait(timeout=900)
+        finally:
+            for proc in started_batch.values():
+                if proc.poll() is None:
+                    proc.kill()
+        print(f"{' and '.join(batch)} done after {time.perf_counter() - started:.0f} s")
     logs = {name: (tmp_path / f"{name}.log").read_text() for name in procs}
     for name, proc in procs.items():
-        assert proc.returncode == 0, f"{name}:\n{logs[name][-4000:]}"
-    print(f"three processes in {time.perf_counter() - started:.0f} s")
+        assert proc.returncode == 0, "\n".join(f"--- {n}:\n{logs[n][-3000:]}" for n in procs)
 
     got = {name: np.load(tmp_path / f"params-{name}.npz") for name in procs}
     # The pair is one computation: both processes hold the same (gathered) state, bit for bit.

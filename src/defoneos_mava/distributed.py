@@ -26,6 +26,7 @@ Environment (read by ``group_from_env``; JAX's own ``JAX_COORDINATOR_ADDRESS``,
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import pickle
 from collections.abc import Callable, Mapping
@@ -129,6 +130,38 @@ def to_host(tree: T) -> T:
         return np.asarray(x) if isinstance(x, jax.Array) else x
 
     return jax.tree_util.tree_map(one, tree)
+
+
+_BARRIER_NUMBERS = itertools.count()
+BARRIER_TIMEOUT_S = 3600  # the slowest host's compile of a full-preset chunk, with room to spare
+
+
+def barrier(name: str) -> None:
+    """Wait until every process is here. Through the coordination service, not a device
+    collective: a collective's first run must find its peers within a fixed rendezvous time
+    (gloo on CPUs: 30 s), which a host that compiles slower, or misses the compilation cache,
+    can exceed. One process: nothing to wait for."""
+    if process_count() == 1:
+        return
+    from jax._src import distributed as jax_distributed
+
+    jax_distributed.global_state.client.wait_at_barrier(f"defoneos/{name}/{next(_BARRIER_NUMBERS)}", BARRIER_TIMEOUT_S * 1000)
+
+
+def compiled_in_step(fn: Callable[..., Any], name: str) -> Callable[..., Any]:
+    """``fn`` (a jitted function) compiled on its first call, then a ``barrier``, then run: so
+    the first run's collectives start on every process at about the same time. Later calls run
+    the same executable (their arguments must keep the first call's shapes and shardings, as
+    the learner's state does)."""
+    executable: list[Any] = []
+
+    def call(*args: Any) -> Any:
+        if not executable:
+            executable.append(fn.lower(*args).compile())
+            barrier(f"{name}-compiled")
+        return executable[0](*args)
+
+    return call
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,6 +25,7 @@ import optax
 import pydantic
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ..distributed import compiled_in_step
 from ..envs.core import AutoReset, EnvParams, EnvState, SwarmEnv
 from ..audit import digest as trajectory
 from ..envs.rollout import run_episode, run_episode_traced
@@ -344,6 +345,8 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
         init_fn = jax.jit(init, out_shardings=shardings)
         chunk_fn = jax.jit(update_chunk, in_shardings=(shardings,), out_shardings=(shardings, NamedSharding(mesh, PartitionSpec())))
         place = lambda state: place_state(state, shardings)
+        if jax.process_count() > 1:
+            chunk_fn = compiled_in_step(chunk_fn, "update_chunk")
     return Learner(
         config=c, env=env, env_params=env_params, init=init_fn, update_chunk=chunk_fn, adopt=adopt, place=place,
         actor_input_size=actor_size, critic_input_size=critic_size,
