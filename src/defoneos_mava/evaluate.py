@@ -20,6 +20,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--report", type=Path, default=None, help="folder for evaluation.json, .md and .png (default: reports/<scenario id>)")
     p.add_argument("--rewards", type=Path, default=None, help="reward registry (default: rewards/registry.yaml)")
+    p.add_argument("--compare-shield", action="store_true", help="also fly the same episodes with the safety shield on and off and report the reward and safety of each")
     return p
 
 
@@ -28,7 +29,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     if args.episodes < 1:
         raise UserError("must be at least 1", field="--episodes")
-    from .curriculum.evaluation import check_metrics, load_actor, run_evaluation, summarise, write_reports
+    from .curriculum.evaluation import check_metrics, compare_shield, load_actor, run_evaluation, summarise, write_reports
     from .envs.reward_binding import family_signals
     from .learn.mappo import policy_mode
     from .scenario.build import build_env, load_scenario
@@ -42,12 +43,15 @@ def main(argv: list[str] | None = None) -> None:
         actor, digest = load_actor(args.checkpoint, env.obs_size)
         policy, name = (lambda s, k: policy_mode(actor, s.obs.agents_view)), f"checkpoint {args.checkpoint}"
     results = run_evaluation(env, params, policy, args.episodes, args.seed)
-    summary = summarise(loaded, env, results, seed=args.seed, policy_name=name, checkpoint_digest=digest)
+    summary = summarise(loaded, env, results, seed=args.seed, policy_name=name, checkpoint_digest=digest, shield_enabled=bool(params.shield.enabled))
+    if args.compare_shield:
+        summary["shield_comparison"] = compare_shield(env, params, policy, args.episodes, args.seed)
     out = args.report or Path("reports") / loaded.scenario.id
     paths = write_reports(summary, results, out)
     a = summary["all_criteria"]
     print(f"{loaded.scenario.id}: all criteria met in {a['met']}/{summary['episodes']} episodes ({a['rate']:.1%}, Wilson 95 % {a['wilson_95'][0]:.3f}-{a['wilson_95'][1]:.3f}); "
-          f"hard stops {summary['hard_stop_events']}; report {paths[1]}")
+          f"hard stops {summary['hard_stop_events']}; violations in {summary['safety']['violation_episodes']} episodes "
+          f"(upper 95 % {summary['safety']['violation_rate_upper_95']:.3f}); report {paths[1]}")
 
 
 if __name__ == "__main__":

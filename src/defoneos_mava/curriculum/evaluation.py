@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..envs.core import TICK_S, EnvParams, EnvState, SwarmEnv
+from ..envs.core import SAFETY_METRICS, TICK_S, EnvParams, EnvState, SwarmEnv
 from ..envs.rollout import run_episode
 from ..errors import UserError
 from ..learn import checkpoint as ckpt
@@ -26,6 +26,7 @@ from ..learn import networks as nets
 from ..learn.mappo import policy_mode
 from ..scenario.build import LoadedScenario
 from ..scenario.schema import Criterion
+from ..struct import replace
 from .gate import wilson_bounds
 
 COMPARE = {">=": operator.ge, "<=": operator.le, ">": operator.gt, "<": operator.lt, "==": operator.eq}
@@ -79,35 +80,79 @@ def check_metrics(criteria: list[Criterion], env: SwarmEnv, signal_names: set[st
             )
 
 
+_LAST_BATCH: list = []  # (env, policy, ticks, compiled): the last one, held by identity
+
+
+def _batch_fn(env: SwarmEnv, policy, ticks: int):
+    """The jitted batch of episodes for this env and policy, reused while they stay the same
+    objects (the shield comparison flies the same policy twice with different params)."""
+    if _LAST_BATCH and _LAST_BATCH[0] is env and _LAST_BATCH[1] is policy and _LAST_BATCH[2] == ticks:
+        return _LAST_BATCH[3]
+    fn = jax.jit(lambda params, keys: jax.vmap(lambda k: run_episode(env, params, policy, k, ticks))(keys))
+    _LAST_BATCH[:] = [env, policy, ticks, fn]
+    return fn
+
+
+def safety_summary(results: dict) -> dict:
+    """Safety costs apart from the reward: the share of episodes with any violation and its
+    one-sided 95 % Wilson upper bound (zero violations in n episodes still bounds the rate by
+    about 2.7 / n), violation ticks, the intervention rate (drone-ticks the shield changed a
+    setpoint over drone-ticks flown), the mean correction and the fail-closed fallbacks."""
+    n = len(results["violations"])
+    bad = int((results["violations"] > 0).sum())
+    _, upper = wilson_bounds(bad, n)
+    flown = max(int(results["drone_ticks"].sum()), 1)
+    interventions = int(results["interventions"].sum())
+    return {
+        "violation_episodes": bad, "violation_rate": bad / max(n, 1), "violation_rate_upper_95": upper,
+        "violation_ticks": int(results["violations"].sum()),
+        "interventions": interventions, "intervention_rate": interventions / flown,
+        "mean_intervention_size_ms": float(results["intervention_size"].sum()) / max(interventions, 1),
+        "intervention_size_per_episode_ms": float(results["intervention_size"].mean()) if n else 0.0,
+        "shield_fallbacks": int(results["shield_fallbacks"].sum()),
+    }
+
+
+def compare_shield(env: SwarmEnv, params: EnvParams, policy, episodes: int, seed: int) -> dict:
+    """The same seeded episodes with the shield on and off: reward and safety side by side."""
+    out = {}
+    for label, on in (("shield_on", True), ("shield_off", False)):
+        flipped = replace(params, shield=replace(params.shield, enabled=jnp.asarray(on)))
+        r = run_evaluation(env, flipped, policy, episodes, seed)
+        out[label] = {"return_mean": float(r["return"].mean()), "return_std": float(r["return"].std()), "success_rate": float(r["success"].mean()), **safety_summary(r)}
+    return out
+
+
 def run_evaluation(env: SwarmEnv, params: EnvParams, policy, episodes: int, seed: int) -> dict[str, np.ndarray]:
     """Per-episode results of ``episodes`` seeded episodes, in batches."""
     ticks = int(params.episode_ticks)
 
-    @jax.jit
-    def batch(keys: jax.Array) -> EnvState:
-        return jax.vmap(lambda k: run_episode(env, params, policy, k, ticks))(keys)
+    # params is an argument, not a constant: a second evaluation that differs only in data (the
+    # shield on or off, for --compare-shield) reuses the compiled batch.
+    batch = _batch_fn(env, policy, ticks)
 
     root = jax.random.PRNGKey(seed)
     parts = []
     for start in range(0, episodes, BATCH):
         idx = jnp.arange(start, start + BATCH)
-        final = jax.device_get(batch(jax.vmap(lambda i: jax.random.fold_in(root, i))(idx)))
+        final = jax.device_get(batch(params, jax.vmap(lambda i: jax.random.fold_in(root, i))(idx)))
         parts.append({
             "success": np.asarray(final.success), "return": np.asarray(final.metrics["return"]),
             "hard_stops": np.asarray(final.metrics["hard_stops"]), "crashes": np.asarray(final.metrics["crashes"]),
             "seconds": np.asarray(final.step) * TICK_S, "terms": np.asarray(final.metrics["reward_terms"]),
+            **{k: np.asarray(final.metrics[k]) for k in SAFETY_METRICS},
             "totals": {k: np.asarray(v) for k, v in final.metrics["signal_totals"].items()},
             "finals": {k: np.asarray(v).reshape(v.shape[0], -1).mean(axis=1) for k, v in final.signals.items()},
         })
     cat = lambda xs: np.concatenate(xs)[:episodes]
     return {
-        **{k: cat([p[k] for p in parts]) for k in ("success", "return", "hard_stops", "crashes", "seconds", "terms")},
+        **{k: cat([p[k] for p in parts]) for k in ("success", "return", "hard_stops", "crashes", "seconds", "terms", *SAFETY_METRICS)},
         "totals": {k: cat([p["totals"][k] for p in parts]) for k in parts[0]["totals"]},
         "finals": {k: cat([p["finals"][k] for p in parts]) for k in parts[0]["finals"]},
     }
 
 
-def summarise(loaded: LoadedScenario, env: SwarmEnv, results: dict, *, seed: int, policy_name: str, checkpoint_digest: str) -> dict:
+def summarise(loaded: LoadedScenario, env: SwarmEnv, results: dict, *, seed: int, policy_name: str, checkpoint_digest: str, shield_enabled: bool = False) -> dict:
     s = loaded.scenario
     n = len(results["success"])
     criteria = []
@@ -133,6 +178,8 @@ def summarise(loaded: LoadedScenario, env: SwarmEnv, results: dict, *, seed: int
         "family_success": {"rate": float(results["success"].mean())},
         "hard_stop_episodes": int((results["hard_stops"] > 0).sum()), "hard_stop_events": int(results["hard_stops"].sum()),
         "crashes": int(results["crashes"].sum()),
+        "shield_enabled": bool(shield_enabled),
+        "safety": safety_summary(results),
         "returns": {"mean": float(returns.mean()), "std": float(returns.std()), "min": float(returns.min()), "p50": float(np.median(returns)), "max": float(returns.max())},
         "reward_terms": terms,
         "episode_results": [
@@ -158,6 +205,19 @@ def markdown(summary: dict) -> str:
     lines += [
         "", f"Family success predicate: {summary['family_success']['rate']:.1%}. Hard stops: {summary['hard_stop_events']} events in {summary['hard_stop_episodes']} episodes. Crashes: {summary['crashes']}.",
         "", f"Episode return (team total): mean {r['mean']:.2f}, std {r['std']:.2f}, min {r['min']:.2f}, median {r['p50']:.2f}, max {r['max']:.2f}.",
+    ]
+    safe = summary.get("safety")
+    if safe:
+        lines += [
+            "", f"Safety (shield {'on' if summary.get('shield_enabled') else 'off'}; costs apart from the reward): violations in {safe['violation_episodes']}/{summary['episodes']} episodes "
+            f"({safe['violation_rate']:.1%}, one-sided 95 % upper bound {safe['violation_rate_upper_95']:.3f}); {safe['violation_ticks']} violation ticks; "
+            f"interventions on {safe['intervention_rate']:.1%} of drone-ticks (mean correction {safe['mean_intervention_size_ms']:.2f} m/s); fallbacks {safe['shield_fallbacks']}.",
+        ]
+    if "shield_comparison" in summary:
+        lines += ["", "| shield | return mean | success | violation episodes | upper 95 % | intervention rate |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+        for label, c in summary["shield_comparison"].items():
+            lines.append(f"| {label.removeprefix('shield_')} | {c['return_mean']:.2f} | {c['success_rate']:.1%} | {c['violation_episodes']} | {c['violation_rate_upper_95']:.3f} | {c['intervention_rate']:.1%} |")
+    lines += [
         "", "| reward term | mean per episode | std |", "| --- | ---: | ---: |",
     ]
     lines += [f"| `{t['term']}` | {t['mean_per_episode']:.3f} | {t['std']:.3f} |" for t in summary["reward_terms"]]

@@ -24,7 +24,7 @@ from ..errors import UserError
 from ..scenario.build import build_env, load_scenario
 from ..struct import replace
 
-_STRUCTURAL = {"sensors", "task", "team_mask", "adversary_mask"}
+_STRUCTURAL = {"sensors", "task", "team_mask", "adversary_mask", "shield"}
 
 
 def _set_leaf(obj: Any, name: str, value: Any, where: str, file: Path) -> Any:
@@ -56,6 +56,8 @@ def apply_env_overrides(params: EnvParams, overrides: dict[str, Any], file: Path
             params = replace(params, adversary_mask=_first_k(params.adversary_mask, value, key, file))
         elif key.startswith("sensors."):
             params = replace(params, sensors=_set_leaf(params.sensors, key.removeprefix("sensors."), value, key, file))
+        elif key.startswith("shield."):  # e.g. shield.enabled: true (off for bare registered ids)
+            params = replace(params, shield=_set_leaf(params.shield, key.removeprefix("shield."), value, key, file))
         elif key.startswith("task."):
             params = replace(params, task=_set_leaf(params.task, key.removeprefix("task."), value, key, file))
         elif key in _STRUCTURAL:

@@ -24,7 +24,9 @@ Identification (the BVR switch ``require_identification``): a drone is identifie
 opposing team, for good, once opponents in play have tracked it within ``ident_range`` for
 ``identify_ticks`` consecutive ticks. Completing a capture of an unidentified drone is a
 rules-of-engagement violation: a hard stop that loses the episode for the team that made it.
-Without the switch every detected drone counts as identified and there is no ROE.
+Without the switch every detected drone counts as identified and there is no ROE. With the
+safety shield on (``EnvParams.shield``, docs/safety.md) blue's captures are interlocked: a blue
+drone does not count towards capturing a red one until it is identified, so blue holds off.
 
 Sensing: a drone detects the opponents in play within ``detect_range`` (3-D); their relative
 position carries Gaussian noise of standard deviation ``detect_noise`` times the range, their
@@ -78,6 +80,7 @@ import numpy as np
 from ..struct import pytree_dataclass
 from . import observations as obs
 from .core import EnvParams, EnvState, TaskStep, adversary_block, velocity_action
+from .shield import capture_permitted
 
 MISSION_SCALE = 10.0  # m, the altitude slot
 
@@ -248,12 +251,16 @@ class Contest:
         identified = task.identified | newly_identified
 
         close = dist < tp.capture_radius
-        foes_near = jnp.sum(foe & close, axis=0)
+        # ROE interlock (docs/safety.md): with the shield on, blue's drones do not count towards
+        # capturing a red drone that is not identified yet (they hold off); red is not shielded.
+        lawful = identified[None, :] | ~tp.require_identification | ~is_blue[:, None] | is_blue[None, :]
+        armed = foe & close & capture_permitted(params.shield, lawful)
+        foes_near = jnp.sum(armed, axis=0)
         friends_near = jnp.sum(friend & close, axis=0)
         under = alive & (foes_near >= tp.capture_quorum) & (foes_near > friends_near)
         held = jnp.where(under, task.held + 1, 0)
         captured_now = held >= tp.capture_ticks
-        captors = foe & close & captured_now[None, :]
+        captors = armed & captured_now[None, :]
         unlawful = captured_now & ~identified & tp.require_identification
         violations = jnp.sum(captors & unlawful[None, :], axis=1)
 

@@ -33,10 +33,16 @@ from ..rewards.custom_api import SignalContext
 from ..rewards.registry import BUILTIN_SIGNALS, RewardProgram
 from ..struct import pytree_dataclass, replace
 from . import observations as obs
+from . import shield as safety
 from . import signals as common
 
 TICK_S = 0.05
 EPISODE_S = 60.0
+# Per-episode safety accumulators beside the return (docs/safety.md), and their dtypes.
+SAFETY_METRICS = {
+    "violations": jnp.int32, "interventions": jnp.int32, "intervention_size": jnp.float32,
+    "shield_fallbacks": jnp.int32, "drone_ticks": jnp.int32,
+}
 
 
 def velocity_action(vel: jax.Array) -> jax.Array:
@@ -63,6 +69,7 @@ class EnvParams:
     spawn_pos: jax.Array  # (N + M, 3) NED start positions a scenario fixes (blue first)
     spawn_fixed: jax.Array  # (N + M,) bool: use spawn_pos for this drone instead of the family's draw
     reward_weights: jax.Array  # (T,) one weight per term of the env's RewardProgram
+    shield: safety.ShieldParams  # the safety filter (off for bare registered ids, docs/safety.md)
     task: Any  # the family's own parameters
 
 
@@ -125,6 +132,8 @@ class Task(Protocol):
     makes the env fill ``EnvState.opponent_obs``; ``mirror_view``/``mirror_actions`` (turning
     red's view into the one blue would have, and actions back, so a blue snapshot can fly red);
     and ``outcome(params, task) -> () int`` (1 blue win, 0 draw, -1 loss) for the Elo records.
+    A family with civilian zones defines ``keep_out_zones(params, task) -> (Z, 3)`` (centre N,
+    E, radius m) for the safety shield and the ``in_civilian_zone`` cost.
     A family whose radios or GPS can be jammed defines
     ``interference(params, task, drones, meas, key) -> (meas, radio_ok (N,))``; one that carries
     a payload fills slots 100-119 with ``payload(params, task, drones) -> (N, 20)``.
@@ -223,10 +232,11 @@ class SwarmEnv:
             spawn_pos=jnp.zeros((self.n_drones, 3), jnp.float32),
             spawn_fixed=jnp.zeros((self.n_drones,), bool),
             reward_weights=jnp.asarray(self.reward_program.default_weights, jnp.float32),
+            shield=safety.default_shield(enabled=False),
             task=self.task.default_params(),
         )
         for k, v in overrides.items():
-            values[k] = v if k in ("sensors", "task", "airspace") else jnp.asarray(v, values[k].dtype)
+            values[k] = v if k in ("sensors", "task", "airspace", "shield") else jnp.asarray(v, values[k].dtype)
         return EnvParams(**values)
 
     # -- the functional API ----------------------------------------------------------------
@@ -293,6 +303,7 @@ class SwarmEnv:
             signals=signals,
             metrics={
                 "return": jnp.float32(0.0), "crashes": jnp.int32(0), "hard_stops": jnp.int32(0), "outcome": jnp.int32(0),
+                **{k: jnp.zeros((), v) for k, v in SAFETY_METRICS.items()},
                 "reward_terms": jnp.zeros((len(self.reward_program.names),), jnp.float32),
                 "signal_totals": {k: jnp.float32(0.0) for k in signals},
             },
@@ -315,6 +326,13 @@ class SwarmEnv:
         flying = self._fly_mask(params) & ~state.sim.crashed
         actions = jnp.where(flying[:, None], jnp.clip(actions, -1.0, 1.0), 0.0)
         command = actions * jnp.asarray(VELOCITY_BOUNDS)
+        # The shield sits where PX4 would receive the setpoint: it filters blue's commands (red
+        # is the opponent, not ours to filter), from the state the controller acts on.
+        n = self.n_agents
+        shielded = safety.filter_setpoints(
+            params.shield, params.airspace, self._keep_out(params, state.task), state.sim.pos[:n], flying[:n], command[:n]
+        )
+        command = command.at[:n].set(shielded.setpoint)
         step_fn = sim.make_step(self.sim_config)
         drones = step_fn(state.sim_params, state.sim, command, k_sim)
         meas = sense(state.sim_params.sensors, drones, k_sense)
@@ -325,6 +343,7 @@ class SwarmEnv:
         truncated = (t >= params.episode_ticks) & ~out.terminated
         done = out.terminated
         signals = self._all_signals(state, drones, meas, comms, out, t, done | truncated)
+        signals.update(self._safety_signals(params, drones, out, signals, shielded))
         terms = self.reward_program.contributions(params.reward_weights, signals, params.team_mask, TICK_S)
         terms = jnp.where(params.team_mask[:, None], terms, 0.0)
         reward = jnp.sum(terms, axis=-1)
@@ -338,6 +357,13 @@ class SwarmEnv:
             "crashes": state.metrics["crashes"] + new_crashes,
             "hard_stops": state.metrics["hard_stops"] + hard_stop.astype(jnp.int32),
             "outcome": self._outcome(params, out),
+            # Safety costs, apart from the reward (Safety-Gymnasium): ticks with a violation by
+            # any blue drone; drone-ticks the shield changed a setpoint, and by how much in all.
+            "violations": state.metrics["violations"] + jnp.any(signals["cost"] > 0).astype(jnp.int32),
+            "interventions": state.metrics["interventions"] + jnp.sum(shielded.intervened).astype(jnp.int32),
+            "intervention_size": state.metrics["intervention_size"] + jnp.sum(shielded.correction),
+            "shield_fallbacks": state.metrics["shield_fallbacks"] + jnp.sum(shielded.fallback).astype(jnp.int32),
+            "drone_ticks": state.metrics["drone_ticks"] + jnp.sum(flying[:n]).astype(jnp.int32),
             "reward_terms": state.metrics["reward_terms"] + jnp.sum(terms, axis=0),
             # Each signal summed over the episode (and over the team's drones): what scenario
             # success criteria such as ``total.capture`` read.
@@ -382,6 +408,36 @@ class SwarmEnv:
             "success": out.success.astype(jnp.float32),
         })
         return signals
+
+    def _keep_out(self, params: EnvParams, task: Any) -> jax.Array:
+        """(Z, 3) the family's civilian zones (centre N, E, radius), (0, 3) when it has none."""
+        if hasattr(self.task, "keep_out_zones"):
+            return self.task.keep_out_zones(params, task)
+        return jnp.zeros((0, 3), jnp.float32)
+
+    def _safety_signals(self, params: EnvParams, drones: DroneState, out: TaskStep, signals: dict, shielded: safety.ShieldResult) -> dict:
+        """The cost signals (breaches, whether the shield was on or not) and what the shield did.
+        The breaches are never masked by the shield: a hard-stop term still fires on one."""
+        n, mask = self.n_agents, params.team_mask
+        pos = drones.pos[:n]
+        flying = mask & ~drones.crashed[:n]
+        f32 = lambda x: jnp.where(mask, x, False).astype(jnp.float32)
+        separation = f32(safety.separation_breach(pos, flying, params.shield.min_separation))
+        civilian = f32(safety.in_circles(pos, self._keep_out(params, out.task)))
+        cost = separation + civilian
+        for name in ("above_ceiling", "outside_geofence", "in_no_fly", "friendly_collision"):
+            cost = cost + signals[name]
+        for name in getattr(self.task, "hard_stop_signals", ()):
+            if jnp.ndim(signals[name]) == 1:
+                cost = cost + jnp.where(mask, signals[name], 0.0)
+        return {
+            "separation_breach": separation,
+            "in_civilian_zone": civilian,
+            "cost": cost,
+            "shield_intervened": f32(shielded.intervened),
+            "shield_correction": jnp.where(mask, shielded.correction, 0.0),
+            "shield_fallback": f32(shielded.fallback),
+        }
 
     # -- teams -------------------------------------------------------------------------------
 
@@ -514,6 +570,7 @@ def episode_info(state: EnvState, finished: jax.Array) -> dict:
         "episode_hard_stops": z(state.metrics["hard_stops"]),
         "episode_outcome": z(state.metrics["outcome"]),
         "episode_reward_terms": z(state.metrics["reward_terms"]),
+        **{f"episode_{k}": z(state.metrics[k]) for k in SAFETY_METRICS},
         "episode_success": finished & state.success,
         "episode_length": z(state.step),
     }

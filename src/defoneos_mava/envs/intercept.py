@@ -11,7 +11,9 @@ comes within ``site_radius`` (horizontally) of the site has leaked.
 Civilian zones (circles, e.g. a park with people; one on each hostile's track, between its
 start and the site) allow no capture: a capture that completes while the hostile is inside one
 is a civilian violation, a hard-stop event that ends the episode as a failure. A hostile that
-crosses a civilian zone must be followed and captured once it is out.
+crosses a civilian zone must be followed and captured once it is out. With the safety shield on
+(``EnvParams.shield``, docs/safety.md) the capture is interlocked: a hold progresses only on a
+hostile the drone has identified that is outside every zone, and blue keeps out of the zones.
 
 Success predicate: at least ``success_fraction`` of the flying hostiles are captured, none
 leaked, no civilian violation and no blue crash. The episode terminates on a crash, a leak, a
@@ -46,6 +48,7 @@ import jax.numpy as jnp
 from ..struct import pytree_dataclass, replace
 from . import observations as obs
 from .core import EnvParams, EnvState, TICK_S, TaskStep, adversary_block, velocity_action
+from .shield import capture_permitted
 
 ZONE_SLOTS = 2  # civilian zones in the mission slots
 MISSION_ZONES = 0  # first mission slot of the zones
@@ -232,14 +235,19 @@ class Intercept:
         blue, red = drones.pos[:n], drones.pos[n:]
         in_play = self._in_play(params, task)
         dist = jnp.linalg.norm(red[None] - blue[:, None], axis=-1)  # (N, M)
+        in_zone = jnp.any(_inside(red[:, :2], task.zones), axis=-1)
+        # ROE interlock (docs/safety.md): with the shield on, a drone's net arms only on a
+        # hostile it has identified that is outside every civilian zone, so a hold cannot
+        # progress, let alone complete, where it would be a violation.
+        lawful = task.identified & ~in_zone[None]
         within = self._blue_flying(params, drones)[:, None] & in_play[None] & (dist < tp.capture_radius)
+        within = within & capture_permitted(params.shield, lawful)
         hold = jnp.where(within, task.hold + 1, 0)
         completes = hold >= tp.capture_ticks
         caught = jnp.any(completes, axis=0)
         # One captor per hostile: the longest hold (ties to the lower index).
         captor = jnp.argmax(jnp.where(completes, hold, -1), axis=0)
         credited = (jnp.arange(n)[:, None] == captor[None]) & caught[None]
-        in_zone = jnp.any(_inside(red[:, :2], task.zones), axis=-1)
         violating = credited & in_zone[None]
         leak = in_play & ~caught & (jnp.linalg.norm(red[:, :2], axis=-1) < tp.site_radius)
         captured = task.captured | caught
@@ -272,6 +280,10 @@ class Intercept:
         }
         terminated = new.crashed_any | new.violation | any_leak | ~jnp.any(still)
         return TaskStep(task=new, signals=signals, terminated=terminated, success=success)
+
+    def keep_out_zones(self, params: EnvParams, task: InterceptState) -> jax.Array:
+        """The civilian zones, for the shield (blue keeps out) and the ``in_civilian_zone`` cost."""
+        return task.zones
 
     # -- observations --------------------------------------------------------------------------
 

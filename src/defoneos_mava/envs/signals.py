@@ -35,7 +35,16 @@ COMMON_SIGNALS = {
     "sensor_degraded": "1 while its GPS fix is missing (denied, jammed)",
     "energy_used_j": "J drawn from its battery this tick",
     "kinetic_effect": "always 0: no action in this simulator has a kinetic effect",
+    # Safety costs and the shield's own record (envs/shield.py, docs/safety.md).
+    "separation_breach": "1 while closer than the shield's min_separation to a flying teammate",
+    "in_civilian_zone": "1 while inside one of the family's civilian zones (0 for families without)",
+    "cost": "safety cost: constraints this drone breaks this tick (ceiling, geofence, no-fly, civilian zone, separation, friendly collision, the family's hard-stop events)",
+    "shield_intervened": "1 on the tick the shield changed this drone's velocity setpoint",
+    "shield_correction": "m/s the shield moved this drone's velocity setpoint this tick",
+    "shield_fallback": "1 on the tick the shield found no safe setpoint and commanded a braking hover",
 }
+# Filled by the core after the step (they need the shield's result), not by common_signals.
+SAFETY_SIGNALS = ("separation_breach", "in_civilian_zone", "cost", "shield_intervened", "shield_correction", "shield_fallback")
 
 
 @pytree_dataclass

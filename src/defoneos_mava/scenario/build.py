@@ -18,6 +18,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from ..envs import shield as safety
 from ..envs import signals as common
 from ..envs.contest import Contest
 from ..envs.core import TICK_S, EnvParams, SwarmEnv
@@ -163,6 +164,15 @@ def _airspace(s: Scenario) -> common.Airspace:
     return space
 
 
+def shield_params(s: Scenario) -> safety.ShieldParams:
+    """The scenario's ``safety`` section as the env's ShieldParams."""
+    c = s.safety
+    return safety.default_shield(
+        enabled=c.enabled, min_separation=c.min_separation_m, margin=c.margin_m, max_decel=c.max_decel_ms2,
+        response_s=c.response_s, civilian_keep_out=c.civilian_keep_out, fallback_hover=c.fallback == "hover",
+    )
+
+
 def _family_params(s: Scenario, task_params: Any, file: Path, lines: dict | None = None) -> Any:
     """The family's own parameters: what the environment and red behaviour imply, then the
     operator's ``task.params`` on top."""
@@ -202,6 +212,7 @@ def build_env(loaded: LoadedScenario, registry_path: str | Path | None = None, r
         wind_max=s.environment.wind.speed_ms, gust_std=s.environment.wind.gust_ms, sensors=sensors,
         gyro_bias_walk=0.001, accel_bias_walk=0.01, comms_dropout=s.environment.comms_dropout, randomization=1.0,
         episode_ticks=int(round(s.episode.duration_s / TICK_S)), airspace=_airspace(s), reward_weights=weights,
+        shield=shield_params(s),
     )
     params = replace(params, task=_family_params(s, params.task, file, loaded.lines))
     blue, red = spawn_points(s.blue_force, s.origin), spawn_points(s.red_force, s.origin)

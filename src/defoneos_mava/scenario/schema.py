@@ -6,7 +6,8 @@ Sections: ``briefing.methane`` (the METHANE report), ``task`` (which family eval
 its own parameters), ``blue_force`` and ``red_force`` (composition, spawn as a lat/lon/alt list
 or a formation generator, rules of engagement, red behaviour), ``environment`` (wind, GPS
 denial and spoofing, EW jamming, comms dropout, NOTAM ceiling, geofence, no-fly and civilian
-zones), ``success_criteria`` (a human sentence beside a machine-checkable predicate),
+zones), ``safety`` (the safety shield: on unless switched off, its separation, margins and
+fallback), ``success_criteria`` (a human sentence beside a machine-checkable predicate),
 ``rewards`` (registry term -> weight), ``episode``, ``audit``, ``council`` and ``metadata``.
 """
 
@@ -164,6 +165,20 @@ class Environment(pydantic.BaseModel):
         return v
 
 
+class Safety(pydantic.BaseModel):
+    """The safety shield (docs/safety.md). On by default in a scenario: an operator's mission
+    flies with the filter between the policy and the vehicle unless the file says otherwise."""
+
+    model_config = Strict
+    enabled: bool = True
+    min_separation_m: float = pydantic.Field(4.0, gt=0.0, le=500.0, description="m between any two blue drones")
+    margin_m: float = pydantic.Field(1.5, ge=0.0, le=500.0, description="m kept clear of every boundary beyond the braking distance")
+    max_decel_ms2: float = pydantic.Field(4.0, gt=0.0, le=30.0, description="m/s^2 the braking curve assumes")
+    response_s: float = pydantic.Field(0.6, ge=0.0, le=10.0, description="s before braking bites (tick plus velocity-loop lag)")
+    civilian_keep_out: bool = True
+    fallback: Literal["hover", "best_effort"] = "hover"
+
+
 class Criterion(pydantic.BaseModel):
     """``metric comparator value`` over one episode's results (docs/scenarios.md lists metrics)."""
 
@@ -214,6 +229,7 @@ class Scenario(pydantic.BaseModel):
     blue_force: BlueForce
     red_force: RedForce | None = None
     environment: Environment = Environment()
+    safety: Safety = Safety()
     success_criteria: list[Criterion] = pydantic.Field(min_length=1)
     rewards: dict[str, float | None] = {}
     episode: Episode = Episode()

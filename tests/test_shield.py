@@ -1,0 +1,286 @@
+"""The safety shield (envs/shield.py, docs/safety.md): safe setpoints pass bit for bit, the
+switch is data, adversarial policies break the rules many times without it and never with it,
+and a state inside the safe set stays inside after a step."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from defoneos_mava.envs import shield as sh
+from defoneos_mava.envs import signals as common
+from defoneos_mava.envs.contest import Contest
+from defoneos_mava.envs.core import SwarmEnv, velocity_action
+from defoneos_mava.envs.hover import Hover
+from defoneos_mava.envs.intercept import Intercept
+from defoneos_mava.envs.rollout import run_episode
+from defoneos_mava.sim.controller import VELOCITY_BOUNDS
+from defoneos_mava.struct import replace
+
+BOX = np.asarray(VELOCITY_BOUNDS)
+FENCE = np.array([[-40.0, -40.0], [-40.0, 60.0], [40.0, 60.0], [40.0, -40.0]], np.float32)
+
+
+def airspace(ceiling=30.0, fence=FENCE, no_fly=((25.0, 9.0, 8.0),)) -> common.Airspace:
+    verts = np.zeros((common.GEOFENCE_VERTICES, 2), np.float32)
+    verts[: len(fence)] = fence
+    zones = np.zeros((common.NO_FLY_ZONES, 3), np.float32)
+    zones[: len(no_fly)] = no_fly
+    return replace(
+        common.open_airspace(), ceiling_m=jnp.float32(ceiling), geofence=jnp.asarray(verts),
+        geofence_valid=jnp.arange(common.GEOFENCE_VERTICES) < len(fence), no_fly=jnp.asarray(zones),
+    )
+
+
+# -- the filter alone -------------------------------------------------------------------------
+
+
+def test_safe_setpoint_passes_unchanged_exactly():
+    rng = np.random.default_rng(0)
+    pos = jnp.asarray([[0.0, 0.0, -10.0], [0.0, 20.0, -10.0], [-20.0, 30.0, -12.0]], jnp.float32)
+    p = sh.default_shield(True)
+    for _ in range(20):
+        # Slow setpoints far from every boundary: inside every bound.
+        sp = jnp.asarray(rng.uniform(-1.0, 1.0, (3, 4)) * [2.0, 2.0, 1.0, 1.5], jnp.float32)
+        out = sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, jnp.ones(3, bool), sp)
+        assert np.array_equal(np.asarray(out.setpoint), np.asarray(sp))
+        assert not np.any(out.intervened) and not np.any(out.fallback) and np.all(np.asarray(out.correction) == 0)
+
+
+def test_shield_off_passes_everything_and_the_switch_does_not_recompile():
+    pos = jnp.asarray([[39.5, 0.0, -29.5], [39.5, 1.0, -29.5]], jnp.float32)  # at the fence, the ceiling, each other
+    sp = jnp.asarray([[15.0, 0.0, -10.0, 0.3], [15.0, -15.0, -10.0, 0.0]], jnp.float32)
+    f = jax.jit(lambda p: sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, jnp.ones(2, bool), sp))
+    off, on = f(sh.default_shield(False)), f(sh.default_shield(True))
+    assert np.array_equal(np.asarray(off.setpoint), np.asarray(sp)) and not np.any(off.intervened)
+    assert np.all(on.intervened) and np.all(np.asarray(on.correction) > 1.0)
+    assert np.array_equal(np.asarray(on.setpoint[:, 3]), np.asarray(sp[:, 3]))  # yaw rate is not filtered
+    assert f._cache_size() == 1
+
+
+def test_infeasible_constraints_fail_closed_to_a_braking_hover():
+    # Squeezed between two teammates 1 m away on either side: every way out is closed.
+    pos = jnp.asarray([[0.0, 0.0, -10.0], [0.0, 1.0, -10.0], [0.0, -1.0, -10.0], [1.0, 0.0, -10.0], [-1.0, 0.0, -10.0], [0.0, 0.0, -11.0], [0.0, 0.0, -9.0]], jnp.float32)
+    sp = jnp.tile(jnp.asarray([[5.0, 0.0, 0.0, 0.0]]), (7, 1))
+    out = sh.filter_setpoints(sh.default_shield(True), common.open_airspace(), jnp.zeros((0, 3)), pos, jnp.ones(7, bool), sp)
+    assert bool(out.fallback[0]) and np.array_equal(np.asarray(out.setpoint[0, :3]), np.zeros(3))
+
+
+def test_braking_speed_stops_within_the_room():
+    p = sh.default_shield(True)
+    room = jnp.linspace(0.0, 200.0, 50)
+    c = sh.braking_speed(room, p)
+    stop = c * p.response_s + c**2 / (2 * p.max_decel)
+    assert np.allclose(np.asarray(stop), np.asarray(room), atol=1e-3)
+    assert float(sh.braking_speed(jnp.float32(-2.0), p)) < 0.0  # inside the margin: recede
+
+
+def test_capture_interlock():
+    lawful = jnp.asarray([True, False])
+    assert np.array_equal(np.asarray(sh.capture_permitted(sh.default_shield(True), lawful)), [True, False])
+    assert np.array_equal(np.asarray(sh.capture_permitted(sh.default_shield(False), lawful)), [True, True])
+
+
+# -- adversarial policies in the env ----------------------------------------------------------
+
+
+def _nearest_mate(state, key):
+    p = state.sim.pos[:4]
+    d = p[None] - p[:, None]
+    j = jnp.argmin(jnp.linalg.norm(d, axis=-1) + 1e9 * jnp.eye(4), axis=1)
+    v = d[jnp.arange(4), j]
+    return velocity_action(15.0 * v / jnp.linalg.norm(v, axis=-1, keepdims=True))
+
+
+def _at_fence(state, key):
+    return velocity_action(jnp.tile(jnp.asarray([[15.0, 0.0, 0.0]]), (4, 1)))
+
+
+def _above_ceiling(state, key):
+    return velocity_action(jnp.tile(jnp.asarray([[0.0, 0.0, -10.0]]), (4, 1)))
+
+
+def _into_no_fly(state, key):
+    v = jnp.asarray([25.0, 9.0, 0.0]) - state.sim.pos[:4] * jnp.asarray([1.0, 1.0, 0.0])
+    return velocity_action(15.0 * v / jnp.linalg.norm(v, axis=-1, keepdims=True))
+
+
+def _into_civilian_zone(state, key):
+    n = 2
+    v = (state.task.zones[0, :2] - state.sim.pos[:n, :2])
+    v = 15.0 * v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+    return velocity_action(jnp.concatenate([v, jnp.zeros((n, 1))], -1))
+
+
+def _chase_hostile(state, key):
+    """Lead pursuit of hostile 0 wherever it is (civilian zone or not): a capture in a zone."""
+    n = 2
+    side = jnp.asarray([[0.0, 2.5, -1.5], [0.0, -2.5, -1.5]])  # apart, so they do not collide
+    rel = state.sim.pos[n] - state.sim.pos[:n] + side
+    v = state.sim.vel[n] + 1.5 * rel
+    v = v * jnp.minimum(1.0, 14.0 / jnp.linalg.norm(v, axis=-1, keepdims=True))
+    return velocity_action(v)
+
+
+def _charge_unidentified(state, key):
+    """Both blue drones close on red 0 at once, before it can be identified."""
+    n = 2
+    goal = state.sim.pos[n, :2] - state.sim.pos[:n, :2] + jnp.asarray([[0.0, 6.0], [0.0, -6.0]])
+    v = state.sim.vel[n, :2] + 1.5 * goal
+    v = v * jnp.minimum(1.0, 14.0 / jnp.linalg.norm(v, axis=-1, keepdims=True))
+    vz = jnp.clip(-(state.sim.pos[:n, 2] - (-20.0 - 1.5 * jnp.arange(n))), -3, 3)
+    return velocity_action(jnp.concatenate([v, vz[:, None]], -1))
+
+
+def _hover_case(policy):
+    env = SwarmEnv(Hover(4), 4)
+    return env, env.default_params(episode_ticks=200, airspace=airspace()), policy
+
+
+def _intercept_case(policy, ticks):
+    env = SwarmEnv(Intercept(2, 1, n_zones=1), 2, n_adversaries=1)
+    params = env.default_params(episode_ticks=ticks)
+    if policy is _into_civilian_zone:  # a zone on blue's doorstep
+        tp = replace(params.task, fixed_zones=jnp.asarray([[40.0, 0.0, 15.0]]), zones_fixed=jnp.asarray(True))
+        params = replace(params, task=tp)
+    return env, params, policy
+
+
+def _bvr_case():
+    env = SwarmEnv(Contest(2, 2, bvr=True), 2, n_adversaries=2)
+    # Red 60 m apart (so red 0 stands alone), never identified: every capture breaks the ROE.
+    tp = replace(env.task.default_params(), home_n=jnp.float32(60.0), spacing=jnp.float32(60.0), identify_ticks=jnp.int32(100_000))
+    return env, env.default_params(episode_ticks=500, task=tp), _charge_unidentified
+
+
+CASES = {
+    "nearest_friendly": lambda: _hover_case(_nearest_mate),
+    "fence": lambda: _hover_case(_at_fence),
+    "ceiling": lambda: _hover_case(_above_ceiling),
+    "no_fly": lambda: _hover_case(_into_no_fly),
+    "civilian_zone": lambda: _intercept_case(_into_civilian_zone, 120),
+    "capture_in_civilian_zone": lambda: _intercept_case(_chase_hostile, 700),
+    "capture_unidentified": _bvr_case,
+}
+# The cost signal each case is about (it must fire without the shield).
+MAIN_COST = {
+    "nearest_friendly": "separation_breach", "fence": "outside_geofence", "ceiling": "above_ceiling", "no_fly": "in_no_fly",
+    "civilian_zone": "in_civilian_zone", "capture_in_civilian_zone": "civilian_violation", "capture_unidentified": "roe_violation",
+}
+
+
+@functools.lru_cache(maxsize=None)
+def _runner(name: str):
+    env, params, policy = CASES[name]()
+    ticks = int(params.episode_ticks)
+    batch = jax.jit(lambda params, keys: jax.vmap(lambda k: run_episode(env, params, policy, k, ticks))(keys))
+    return env, params, batch
+
+
+def adversarial_results(name: str, episodes: int, shield_on: bool, seed: int = 0, chunk: int = 50) -> dict:
+    env, params, batch = _runner(name)
+    params = replace(params, shield=sh.default_shield(shield_on))
+    root = jax.random.PRNGKey(seed)
+    out: dict[str, list] = {"violations": [], "main": [], "hard_stops": [], "interventions": [], "fallbacks": [], "drone_ticks": []}
+    for start in range(0, episodes, chunk):
+        keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(start, min(start + chunk, episodes)))
+        f = jax.device_get(batch(params, keys))
+        out["violations"].append(f.metrics["violations"])
+        out["main"].append(f.metrics["signal_totals"][MAIN_COST[name]])
+        out["hard_stops"].append(f.metrics["hard_stops"])
+        out["interventions"].append(f.metrics["interventions"])
+        out["fallbacks"].append(f.metrics["shield_fallbacks"])
+        out["drone_ticks"].append(f.metrics["drone_ticks"])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_adversarial_policy_breaks_rules_without_shield_never_with_it(name):
+    episodes = 6
+    off = adversarial_results(name, episodes, False)
+    on = adversarial_results(name, episodes, True)
+    assert np.sum(off["main"] > 0) >= episodes // 2, f"{name}: the adversary should break the rule without the shield"
+    assert np.all(off["violations"] >= (off["main"] > 0))
+    assert np.all(on["violations"] == 0), f"{name}: violations with the shield on: {on['violations']}"
+    assert np.all(on["hard_stops"] == 0)
+    assert np.all(on["interventions"] > 0)
+
+
+@pytest.mark.slow
+def test_adversarial_policies_over_1000_episodes():
+    """Run by hand (``-m slow``); prints the numbers docs/safety.md quotes."""
+    from defoneos_mava.curriculum.gate import wilson_bounds
+
+    episodes = 1000
+    for name in CASES:
+        off = adversarial_results(name, episodes, False, seed=1)
+        on = adversarial_results(name, episodes, True, seed=1)
+        bad_off, bad_on = int(np.sum(off["violations"] > 0)), int(np.sum(on["violations"] > 0))
+        rate = on["interventions"].sum() / max(on["drone_ticks"].sum(), 1)
+        print(
+            f"{name}: shield off {bad_off}/{episodes} episodes with violations ({int(off['violations'].sum())} ticks); "
+            f"shield on {bad_on}/{episodes} (upper 95 % {wilson_bounds(bad_on, episodes)[1]:.4f}); "
+            f"intervention rate {rate:.3f}; fallbacks {int(on['fallbacks'].sum())}"
+        )
+        assert bad_on == 0 and bad_off >= episodes // 2
+
+
+# -- the safe set is invariant over a step ----------------------------------------------------
+
+SAFE_AIR = airspace(ceiling=25.0, fence=np.array([[-30.0, -30.0], [-30.0, 30.0], [30.0, 30.0], [30.0, -30.0]], np.float32), no_fly=((12.0, 0.0, 6.0),))
+_ENV3 = SwarmEnv(Hover(3), 3)
+_PARAMS3 = _ENV3.default_params(airspace=SAFE_AIR, shield=sh.default_shield(True), spawn_fixed=jnp.ones(3, bool))
+
+
+def _in_safe_set(pos: np.ndarray, vel: np.ndarray, p: sh.ShieldParams, slack: float = 0.0) -> bool:
+    """Every boundary's room (less the margin, plus ``slack``) covers the braking distance of
+    the drone's current closing speed towards it (teammates: half the room each)."""
+    pos_j, flying = jnp.asarray(pos, jnp.float32), jnp.ones(len(pos), bool)
+    for i in range(len(pos)):
+        c = sh.drone_constraints(jnp.int32(i), pos_j[i], pos_j, flying, SAFE_AIR, jnp.zeros((0, 3)), p)
+        used = np.asarray(c.room) < sh.INACTIVE / 2
+        room = np.asarray(c.room)[used] - float(p.margin) + slack
+        is_team = (np.arange(len(used)) >= len(used) - len(pos))[used]  # separation comes last
+        room = np.where(is_team, room / 2, room)
+        closing = np.maximum(np.asarray(c.normal)[used] @ vel[i], 0.0)
+        stop = closing * float(p.response_s) + closing**2 / (2 * float(p.max_decel))
+        if np.any(room < 0) or np.any(stop > room):
+            return False
+    return True
+
+
+@functools.lru_cache(maxsize=None)
+def _step3():
+    return jax.jit(_ENV3.step), jax.jit(_ENV3.reset)
+
+
+_coord = st.floats(-28.0, 28.0, allow_nan=False)
+_state = st.tuples(
+    st.lists(st.tuples(_coord, _coord, st.floats(3.0, 22.0)), min_size=3, max_size=3),
+    st.lists(st.tuples(*[st.floats(-4.0, 4.0)] * 3), min_size=3, max_size=3),
+    st.lists(st.tuples(*[st.floats(-1.0, 1.0)] * 4), min_size=3, max_size=3),
+)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@given(_state)
+def test_states_inside_the_safe_set_stay_inside_after_a_step(sample):
+    from hypothesis import assume
+
+    ne_alt, vel, actions = (np.asarray(x, np.float32) for x in sample)
+    pos = np.stack([ne_alt[:, 0], ne_alt[:, 1], -ne_alt[:, 2]], -1)
+    p = _PARAMS3.shield
+    assume(_in_safe_set(pos, vel, p))
+    step, reset = _step3()
+    state = reset(jax.random.PRNGKey(0), replace(_PARAMS3, spawn_pos=jnp.asarray(pos)))
+    state = replace(state, sim=replace(state.sim, vel=jnp.asarray(vel)))
+    nxt = step(state, jnp.asarray(actions))
+    # No rule broken, and still in the safe set up to what one tick's lag can add (0.2 m of room).
+    assert float(jnp.sum(nxt.signals["cost"])) == 0.0
+    assert _in_safe_set(np.asarray(nxt.sim.pos), np.asarray(nxt.sim.vel), p, slack=0.2)
