@@ -284,3 +284,53 @@ def test_states_inside_the_safe_set_stay_inside_after_a_step(sample):
     # No rule broken, and still in the safe set up to what one tick's lag can add (0.2 m of room).
     assert float(jnp.sum(nxt.signals["cost"])) == 0.0
     assert _in_safe_set(np.asarray(nxt.sim.pos), np.asarray(nxt.sim.vel), p, slack=0.2)
+
+
+# -- scenario, stage overrides, evaluation ----------------------------------------------------
+
+
+def _scenario_with(tmp_path, safety: dict | None):
+    import yaml
+
+    data = yaml.safe_load(open("scenarios/scn-006-heathrow-swarm.yaml").read())
+    if safety is not None:
+        data["safety"] = safety
+    out = tmp_path / "scn.yaml"
+    out.write_text(yaml.safe_dump(data, sort_keys=False))
+    return out
+
+
+def test_scenario_safety_section(tmp_path):
+    from defoneos_mava.errors import UserError
+    from defoneos_mava.scenario.build import build_env, load_scenario
+
+    _, params = build_env(load_scenario(_scenario_with(tmp_path, None)))
+    assert bool(params.shield.enabled) and float(params.shield.min_separation) == 4.0  # on by default in scenarios
+    _, params = build_env(load_scenario(_scenario_with(tmp_path, {"enabled": False, "min_separation_m": 6.5, "fallback": "best_effort"})))
+    assert not bool(params.shield.enabled) and float(params.shield.min_separation) == 6.5 and not bool(params.shield.fallback_hover)
+    with pytest.raises(UserError) as err:
+        load_scenario(_scenario_with(tmp_path, {"min_separation_m": -1.0}))
+    assert "safety" in str(err.value) and "min_separation_m" in str(err.value)
+
+
+def test_registered_ids_are_off_and_a_stage_turns_the_shield_on(tmp_path):
+    from defoneos_mava.curriculum.stage_env import apply_env_overrides
+    from defoneos_mava.envs.registry import make
+    from defoneos_mava.errors import UserError
+
+    _, params = make("hover-v0")
+    assert not bool(params.shield.enabled)
+    on = apply_env_overrides(params, {"shield.enabled": True, "shield.min_separation": 5.0}, tmp_path / "c.yaml")
+    assert bool(on.shield.enabled) and float(on.shield.min_separation) == 5.0
+    with pytest.raises(UserError):
+        apply_env_overrides(params, {"shield.warp": 1.0}, tmp_path / "c.yaml")
+
+
+def test_safety_summary_bounds_the_violation_rate():
+    from defoneos_mava.curriculum.evaluation import safety_summary
+
+    n = 1000
+    results = {"violations": np.zeros(n, int), "interventions": np.full(n, 5), "intervention_size": np.full(n, 2.0), "shield_fallbacks": np.zeros(n, int), "drone_ticks": np.full(n, 100)}
+    s = safety_summary(results)
+    assert s["violation_episodes"] == 0 and 0.0 < s["violation_rate_upper_95"] < 0.003
+    assert s["intervention_rate"] == pytest.approx(0.05) and s["mean_intervention_size_ms"] == pytest.approx(0.4)
