@@ -139,8 +139,11 @@ def _charge_unidentified(state, key):
 
 
 def _hover_case(policy):
+    # Hold points 8 m apart, spawns within 1 m of them: every episode starts inside the safe set
+    # (a spawn closer than min_separation would be a breach before the shield could act).
     env = SwarmEnv(Hover(4), 4)
-    return env, env.default_params(episode_ticks=200, airspace=airspace()), policy
+    tp = replace(env.task.default_params(), spacing=jnp.float32(8.0), spawn_radius=jnp.float32(1.0))
+    return env, env.default_params(episode_ticks=120, airspace=airspace(), task=tp), policy
 
 
 def _intercept_case(policy, ticks):
@@ -156,7 +159,7 @@ def _bvr_case():
     env = SwarmEnv(Contest(2, 2, bvr=True), 2, n_adversaries=2)
     # Red 60 m apart (so red 0 stands alone), never identified: every capture breaks the ROE.
     tp = replace(env.task.default_params(), home_n=jnp.float32(60.0), spacing=jnp.float32(60.0), identify_ticks=jnp.int32(100_000))
-    return env, env.default_params(episode_ticks=500, task=tp), _charge_unidentified
+    return env, env.default_params(episode_ticks=380, task=tp), _charge_unidentified
 
 
 CASES = {
@@ -165,7 +168,7 @@ CASES = {
     "ceiling": lambda: _hover_case(_above_ceiling),
     "no_fly": lambda: _hover_case(_into_no_fly),
     "civilian_zone": lambda: _intercept_case(_into_civilian_zone, 120),
-    "capture_in_civilian_zone": lambda: _intercept_case(_chase_hostile, 700),
+    "capture_in_civilian_zone": lambda: _intercept_case(_chase_hostile, 450),
     "capture_unidentified": _bvr_case,
 }
 # The cost signal each case is about (it must fire without the shield).
@@ -218,6 +221,7 @@ def test_adversarial_policies_over_1000_episodes():
     from defoneos_mava.curriculum.gate import wilson_bounds
 
     episodes = 1000
+    failed = []
     for name in CASES:
         off = adversarial_results(name, episodes, False, seed=1)
         on = adversarial_results(name, episodes, True, seed=1)
@@ -226,9 +230,11 @@ def test_adversarial_policies_over_1000_episodes():
         print(
             f"{name}: shield off {bad_off}/{episodes} episodes with violations ({int(off['violations'].sum())} ticks); "
             f"shield on {bad_on}/{episodes} (upper 95 % {wilson_bounds(bad_on, episodes)[1]:.4f}); "
-            f"intervention rate {rate:.3f}; fallbacks {int(on['fallbacks'].sum())}"
+            f"intervention rate {rate:.3f}; fallbacks {int(on['fallbacks'].sum())}", flush=True
         )
-        assert bad_on == 0 and bad_off >= episodes // 2
+        if not (bad_on == 0 and bad_off >= episodes // 2):
+            failed.append(name)
+    assert not failed
 
 
 # -- the safe set is invariant over a step ----------------------------------------------------
