@@ -335,16 +335,23 @@ class SwarmEnv:
         command = command.at[:n].set(shielded.setpoint)
         step_fn = sim.make_step(self.sim_config)
         drones = step_fn(state.sim_params, state.sim, command, k_sim)
-        return self.advance(state, drones, (key, k_sense, k_comms, k_task, k_jam))
+        return self.advance(state, drones, (key, k_sense, k_comms, k_task, k_jam), shielded)
 
-    def advance(self, state: EnvState, drones: DroneState, keys: tuple[jax.Array, ...] | None = None) -> EnvState:
+    def advance(self, state: EnvState, drones: DroneState, keys: tuple[jax.Array, ...] | None = None, shielded: safety.ShieldResult | None = None) -> EnvState:
         """Everything a step does after the physics tick, given the drones that tick produced:
         sensing, the task, comms, signals, reward and observations. ``step`` calls it with the
         simulator's drones; the MAVLink adapter calls it with drones rebuilt from telemetry, so
         a policy flying a real vehicle sees the observation it was trained on. ``keys`` are
         (next key, sense, comms, task, jamming); by default split from ``state.key`` as ``step``
-        does (the first of its six, the physics key, unused)."""
+        does (the first of its six, the physics key, unused). ``shielded`` is what the safety
+        filter did to this tick's setpoints (None: it did nothing, as when the adapter filtered
+        them itself before sending)."""
         params = state.params
+        if shielded is None:
+            n = self.n_agents
+            shielded = safety.ShieldResult(
+                setpoint=jnp.zeros((n, 4)), intervened=jnp.zeros((n,), bool), correction=jnp.zeros((n,)), fallback=jnp.zeros((n,), bool),
+            )
         if keys is None:
             key, _, k_sense, k_comms, k_task, k_jam = jax.random.split(state.key, 6)
         else:
@@ -366,6 +373,7 @@ class SwarmEnv:
         hard_stop = jnp.zeros((), bool)
         for name in getattr(self.task, "hard_stop_signals", ()):
             hard_stop = hard_stop | jnp.any(out.signals[name] > 0)
+        flying_blue = (self._fly_mask(params) & ~state.sim.crashed)[: self.n_agents]  # the drones this tick flew
         metrics = {
             "return": state.metrics["return"] + jnp.sum(reward),
             "crashes": state.metrics["crashes"] + new_crashes,
@@ -377,7 +385,7 @@ class SwarmEnv:
             "interventions": state.metrics["interventions"] + jnp.sum(shielded.intervened).astype(jnp.int32),
             "intervention_size": state.metrics["intervention_size"] + jnp.sum(shielded.correction),
             "shield_fallbacks": state.metrics["shield_fallbacks"] + jnp.sum(shielded.fallback).astype(jnp.int32),
-            "drone_ticks": state.metrics["drone_ticks"] + jnp.sum(flying[:n]).astype(jnp.int32),
+            "drone_ticks": state.metrics["drone_ticks"] + jnp.sum(flying_blue).astype(jnp.int32),
             "reward_terms": state.metrics["reward_terms"] + jnp.sum(terms, axis=0),
             # Each signal summed over the episode (and over the team's drones): what scenario
             # success criteria such as ``total.capture`` read.
