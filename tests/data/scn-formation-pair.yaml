@@ -21,3 +21,5 @@ blue_force:
 success_criteria:
   - {text: "route flown in formation", metric: success, comparator: "==", value: 1}
 episode: {duration_s: 20}
+# A close pair (slot 7 m behind and beside the leader): the shield's separation is set for it.
+safety: {min_separation_m: 2.0, margin_m: 0.5}

@@ -326,12 +326,8 @@ class SwarmEnv:
         flying = self._fly_mask(params) & ~state.sim.crashed
         actions = jnp.where(flying[:, None], jnp.clip(actions, -1.0, 1.0), 0.0)
         command = actions * jnp.asarray(VELOCITY_BOUNDS)
-        # The shield sits where PX4 would receive the setpoint: it filters blue's commands (red
-        # is the opponent, not ours to filter), from the state the controller acts on.
         n = self.n_agents
-        shielded = safety.filter_setpoints(
-            params.shield, params.airspace, self._keep_out(params, state.task), state.sim.pos[:n], flying[:n], command[:n]
-        )
+        shielded = self.shield(state, command[:n])
         command = command.at[:n].set(shielded.setpoint)
         step_fn = sim.make_step(self.sim_config)
         drones = step_fn(state.sim_params, state.sim, command, k_sim)
@@ -430,6 +426,16 @@ class SwarmEnv:
             "success": out.success.astype(jnp.float32),
         })
         return signals
+
+    def shield(self, state: EnvState, setpoints: jax.Array) -> safety.ShieldResult:
+        """Blue's velocity setpoints (N, 4) in m/s through the safety filter, from ``state``. It
+        sits where PX4 receives the setpoint (red is the opponent, not ours to filter); ``step``
+        calls it, and so does the MAVLink adapter before it sends a setpoint."""
+        n = self.n_agents
+        flying = (self._fly_mask(state.params) & ~state.sim.crashed)[:n]
+        return safety.filter_setpoints(
+            state.params.shield, state.params.airspace, self._keep_out(state.params, state.task), state.sim.pos[:n], flying, setpoints
+        )
 
     def _keep_out(self, params: EnvParams, task: Any) -> jax.Array:
         """(Z, 3) the family's civilian zones (centre N, E, radius), (0, 3) when it has none."""

@@ -137,8 +137,8 @@ def reference_episode(env: SwarmEnv, params: EnvParams, policy: Policy, seed: in
     ticks = int(params.episode_ticks) if max_ticks is None else min(max_ticks, int(params.episode_ticks))
     positions = [np.asarray(state.sim.pos[: env.n_agents])]
     while not bool(state.done | state.truncated) and int(state.step) < ticks:
-        command = jnp.asarray(policy.decide(state), jnp.float32)
-        state = fns.advance(state, fns.physics(state, command))
+        shielded = fns.shield(state, jnp.asarray(policy.decide(state), jnp.float32))
+        state = fns.advance(state, fns.physics(state, shielded.setpoint), shielded)
         positions.append(np.asarray(state.sim.pos[: env.n_agents]))
     return EpisodeTrace(np.stack(positions), bool(state.success), int(state.step), float(state.metrics["return"]))
 
@@ -360,7 +360,8 @@ def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config
     while True:
         now = fleet.vehicle_time()
         late += now - next_decision > TICK_S  # a whole tick behind the vehicles' clock
-        command = policy.decide(state)
+        shielded = mirror.fns.shield(state, jnp.asarray(policy.decide(state), jnp.float32))  # the env's own safety filter
+        command = np.asarray(shielded.setpoint, np.float64)
         fleet.setpoints[:] = command
         fleet.stream_now()  # the decision goes out at once; the stream carries on from here
         if log:
@@ -371,7 +372,7 @@ def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config
         # vehicle (after a stall on a busy host, rather than several decisions on one report).
         fleet.wait_until(lambda: fleet.vehicle_time() >= next_decision and all(a > b for a, b in zip(fleet.position_stamps(), used)), "the next telemetry tick", 10.0)
         drones = fleet.drones()
-        state = mirror.advance(drones)
+        state = mirror.advance(drones, shielded)
         positions.append(np.asarray(state.sim.pos[: env.n_agents]))
         if log:
             for i, link in enumerate(fleet.links):

@@ -80,8 +80,11 @@ class EpisodeFunctions:
     def __init__(self, env: SwarmEnv) -> None:
         self.env = env
         self.reset = jax.jit(env.reset)
-        self.advance = jax.jit(lambda state, drones: env.advance(state, drones))
-        self.advance_reported = jax.jit(lambda state, drones: env.advance(state, with_crashes(state, drones)))
+        # The safety filter runs on the policy's setpoints before they fly (the env's step does
+        # the same), and what it did goes into the state's safety costs.
+        self.shield = jax.jit(env.shield)
+        self.advance = jax.jit(lambda state, drones, shielded: env.advance(state, drones, None, shielded))
+        self.advance_reported = jax.jit(lambda state, drones, shielded: env.advance(state, with_crashes(state, drones), None, shielded))
         sim_step = sim.make_step(env.sim_config)
 
         def physics(state: EnvState, command: jax.Array) -> DroneState:
@@ -102,10 +105,11 @@ class Mirror:
         k_reset, _ = episode_keys(seed, episode)
         self.state: EnvState = self.fns.reset(k_reset, params)
         self._last_vel: np.ndarray | None = None
-        self.warm = self.fns.advance_reported(self.state, self.state.sim)  # a later state, for warm-ups
+        idle = self.fns.shield(self.state, jnp.zeros((env.n_agents, 4), jnp.float32))
+        self.warm = self.fns.advance_reported(self.state, self.state.sim, idle)  # a later state, for warm-ups
         # Compile now, for the reset state and for the later ones (their types can differ in
         # weak typing), rather than at the first decisions of a flight.
-        jax.block_until_ready(self.fns.advance_reported(self.warm, self.warm.sim))
+        jax.block_until_ready(self.fns.advance_reported(self.warm, self.warm.sim, idle))
 
     def start_positions(self) -> np.ndarray:
         """(N, 3) where the episode starts each drone, mission NED."""
@@ -115,13 +119,13 @@ class Mirror:
         """The drones as the episode starts (the first acceleration is measured from here)."""
         self._last_vel = t.vel
 
-    def advance(self, t: TelemetryDrones) -> EnvState:
+    def advance(self, t: TelemetryDrones, shielded) -> EnvState:
         """One decision period (the env's 50 ms tick) later, with the drones as reported."""
         accel = np.zeros_like(t.vel) if self._last_vel is None else (t.vel - self._last_vel) / TICK_S
         self._last_vel = t.vel
         f = lambda a: jnp.asarray(a, jnp.float32)
         drones = replace(self.state.sim, pos=f(t.pos), vel=f(t.vel), quat=f(t.quat), omega=f(t.omega), accel=f(accel), voltage=f(t.voltage), soc=f(t.soc))
-        self.state = self.fns.advance_reported(self.state, drones)
+        self.state = self.fns.advance_reported(self.state, drones, shielded)
         return self.state
 
     @property
