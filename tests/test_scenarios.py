@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from defoneos_mava import evaluate
@@ -232,8 +232,19 @@ def mutated(draw):
     return tree
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+def _without(base, key):
+    tree = copy.deepcopy(base)
+    del tree[key]
+    return tree
+
+
+# derandomize: CI keeps no example database, so the same 60 mutants run everywhere. The explicit
+# examples guarantee both outcomes: dropping optional sections builds, dropping a required one fails.
+@settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(tree=mutated())
+@example(tree=_without(FUZZ_BASES[0], "metadata"))
+@example(tree=_without(FUZZ_BASES[1], "council"))
+@example(tree=_without(FUZZ_BASES[0], "briefing"))
 def test_fuzz_scenario_never_crashes(tmp_path_factory, tree):
     path = tmp_path_factory.mktemp("fuzz") / "scn.yaml"
     path.write_text(yaml.safe_dump(tree, sort_keys=False, allow_unicode=True))

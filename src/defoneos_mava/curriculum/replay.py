@@ -73,12 +73,27 @@ def pick(records: list[dict], stage: str | None, attempt: int | None, run_dir: P
     raise UserError(f"stage {stage} has no gate attempt {attempt}", field="--attempt", fix=f"use one of {[r['attempt'] for r in mine]}")
 
 
-def replay_episode(run_dir: Path, episode: int, *, stage: str | None = None, attempt: int | None = None, alone: bool = False, public_key=None) -> ReplayResult:
+@dataclasses.dataclass(frozen=True)
+class AuditedAttempt:
+    """A gate attempt rebuilt from a verified log: its record, env, parameters and actor."""
+
+    record: dict
+    env: object
+    params: object
+    actor: object
+    key: jax.Array
+
+    def check_episode(self, episode: int) -> None:
+        n = len(self.record["replay"]["episodes"])
+        if not 0 <= episode < n:
+            raise UserError(f"gate attempt {self.record['attempt']} of {self.record['stage']} has episodes 0 to {n - 1}", field="--episode")
+
+
+def load_attempt(run_dir: Path, *, stage: str | None = None, attempt: int | None = None, public_key=None) -> AuditedAttempt:
+    """Verify the log, pick the gate attempt and rebuild what it flew (curriculum, reward weights
+    and actor file checked against the run and the record)."""
     record = pick(gate_records(run_dir, public_key), stage, attempt, run_dir)
     info = record["replay"]
-    episodes = info["episodes"]
-    if not 0 <= episode < len(episodes):
-        raise UserError(f"gate attempt {record['attempt']} of {record['stage']} has episodes 0 to {len(episodes) - 1}", field="--episode")
     run = json.loads((run_dir / "run.json").read_text())
     curriculum_file = Path(run["curriculum"])
     if not curriculum_file.exists() or hashlib.sha256(curriculum_file.read_bytes()).hexdigest() != run["curriculum_sha256"]:
@@ -98,17 +113,36 @@ def replay_episode(run_dir: Path, episode: int, *, stage: str | None = None, att
     networks, _ = ckpt.load(actor_file, stage_file_template(actor_file))
     actor = jax.tree_util.tree_map(jnp.asarray, networks["actor"])
     key = gate_key(info["key"]["seed"], info["key"]["stage_index"], info["key"]["attempt"])
-    ev = jax.device_get(make_evaluator(built.env, params, len(episodes), digests=True)(actor, key))
+    return AuditedAttempt(record, built.env, params, actor, key)
+
+
+def replay_episode(run_dir: Path, episode: int, *, stage: str | None = None, attempt: int | None = None, alone: bool = False, public_key=None) -> ReplayResult:
+    a = load_attempt(run_dir, stage=stage, attempt=attempt, public_key=public_key)
+    a.check_episode(episode)
+    episodes = a.record["replay"]["episodes"]
+    ev = jax.device_get(make_evaluator(a.env, a.params, len(episodes), digests=True)(a.actor, a.key))
     replayed = trajectory.digest_hex(ev.digests)[episode]
     lone = None
     if alone:
         # Episode i of the batch starts from fold_in(key, i); a batch of one from fold_in(k, 0).
-        lone_key = jax.random.fold_in(key, episode)
-        lone = trajectory.digest_hex(jax.device_get(_alone(built.env, params, actor, lone_key)))[0]
+        lone = trajectory.digest_hex(jax.device_get(_alone(a.env, a.params, a.actor, jax.random.fold_in(a.key, episode))))[0]
     return ReplayResult(
-        stage=record["stage"], attempt=record["attempt"], episode=episode, recorded=episodes[episode]["digest"], replayed=replayed,
+        stage=a.record["stage"], attempt=a.record["attempt"], episode=episode, recorded=episodes[episode]["digest"], replayed=replayed,
         alone=lone, recorded_return=episodes[episode]["return"], replayed_return=float(ev.final.metrics["return"][episode]),
     )
+
+
+def replay_track(run_dir: Path, episode: int, *, stage: str | None = None, attempt: int | None = None, public_key=None):
+    """Episode N of a gate attempt, flown by itself with every tick kept (``views.Track``) for
+    the operator views. It is the lone run (``alone``), so on some devices its floats may differ
+    from the audited batch's in the last bits; ``replay_episode`` is the audit check."""
+    from ..learn.mappo import policy_mode
+    from ..views import record_episode
+
+    a = load_attempt(run_dir, stage=stage, attempt=attempt, public_key=public_key)
+    a.check_episode(episode)
+    title = f"{a.record['stage']} gate attempt {a.record['attempt']} episode {episode}"
+    return record_episode(a.env, a.params, lambda s, k: policy_mode(a.actor, s.obs.agents_view), jax.random.fold_in(a.key, episode), title=title)
 
 
 def _alone(env, params, actor, episode_key: jax.Array) -> jax.Array:

@@ -434,10 +434,10 @@ class SwarmEnv:
         n = self.n_agents
         flying = (self._fly_mask(state.params) & ~state.sim.crashed)[:n]
         return safety.filter_setpoints(
-            state.params.shield, state.params.airspace, self._keep_out(state.params, state.task), state.sim.pos[:n], flying, setpoints
+            state.params.shield, state.params.airspace, self.keep_out(state.params, state.task), state.sim.pos[:n], flying, setpoints
         )
 
-    def _keep_out(self, params: EnvParams, task: Any) -> jax.Array:
+    def keep_out(self, params: EnvParams, task: Any) -> jax.Array:
         """(Z, 3) the family's civilian zones (centre N, E, radius), (0, 3) when it has none."""
         if hasattr(self.task, "keep_out_zones"):
             return self.task.keep_out_zones(params, task)
@@ -451,7 +451,7 @@ class SwarmEnv:
         flying = mask & ~drones.crashed[:n]
         f32 = lambda x: jnp.where(mask, x, False).astype(jnp.float32)
         separation = f32(safety.separation_breach(pos, flying, params.shield.min_separation))
-        civilian = f32(safety.in_circles(pos, self._keep_out(params, out.task)))
+        civilian = f32(safety.in_circles(pos, self.keep_out(params, out.task)))
         cost = separation + civilian
         for name in ("above_ceiling", "outside_geofence", "in_no_fly", "friendly_collision"):
             cost = cost + signals[name]
