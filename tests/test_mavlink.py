@@ -374,21 +374,32 @@ def test_adapter_without_vehicles_says_so_and_exits_2(tmp_path, capsys):
     assert "a heartbeat from every vehicle did not happen" in err and "Fix:" in err and "Traceback" not in err
 
 
-@pytest.mark.slow
-def test_adapter_reports_a_refused_arm_and_exits_2(tmp_path, capsys):
-    from defoneos_mava import fly
-
+def _bare_pair() -> Running:
+    """Two simulated vehicles with the test's own clients closed, for fly.main to connect to."""
     w = Running(2)
     for c in w.clients:
         c.close()
-    w.endpoint.vehicles[1]._arm_disarm = lambda *a: (mavlink.MAV_RESULT_DENIED, "Arming denied: test")
+    return w
+
+
+def _fly_scripted_pair(w: Running, log: Path) -> int:
+    """fly.main with the scripted formation policy against ``w``; its exit code (w is closed)."""
+    from defoneos_mava import fly
+
     endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
     try:
         with pytest.raises(SystemExit) as exit_info:
-            fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints, "--connect-timeout", "60", "--log", str(tmp_path / "f.mcap")])
+            fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints, "--connect-timeout", "60", "--log", str(log)])
     finally:
         w.close()
-    assert exit_info.value.code == 2
+    return exit_info.value.code
+
+
+@pytest.mark.slow
+def test_adapter_reports_a_refused_arm_and_exits_2(tmp_path, capsys):
+    w = _bare_pair()
+    w.endpoint.vehicles[1]._arm_disarm = lambda *a: (mavlink.MAV_RESULT_DENIED, "Arming denied: test")
+    assert _fly_scripted_pair(w, tmp_path / "f.mcap") == 2
     err = capsys.readouterr().err
     assert "vehicle 1 (sysid 2)" in err and "refused arming: denied (Arming denied: test)" in err
     assert (tmp_path / "f.mcap").exists()  # the log of what happened is kept
@@ -398,11 +409,7 @@ def test_adapter_reports_a_refused_arm_and_exits_2(tmp_path, capsys):
 def test_adapter_reports_a_lost_link(tmp_path, capsys):
     """The endpoint goes away once the vehicles are armed: one message, exit 2, and the adapter
     does not hang."""
-    from defoneos_mava import fly
-
-    w = Running(2)
-    for c in w.clients:
-        c.close()
+    w = _bare_pair()
     original = w.endpoint.vehicles[0]._takeoff
 
     def takeoff_then_vanish(*args):
@@ -410,13 +417,7 @@ def test_adapter_reports_a_lost_link(tmp_path, capsys):
         return original(*args)
 
     w.endpoint.vehicles[0]._takeoff = takeoff_then_vanish
-    endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
-    try:
-        with pytest.raises(SystemExit) as exit_info:
-            fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints, "--connect-timeout", "60", "--log", str(tmp_path / "f.mcap")])
-    finally:
-        w.close()
-    assert exit_info.value.code == 2
+    assert _fly_scripted_pair(w, tmp_path / "f.mcap") == 2
     assert "lost the link to vehicle 0 (sysid 1)" in capsys.readouterr().err
 
 

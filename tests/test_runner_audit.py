@@ -93,8 +93,17 @@ def test_stage_may_name_a_scenario_file(tmp_path, monkeypatch):
             success_threshold: 0.5
             rewards: {crash: -3}
             overrides: {env: {episode_ticks: 50}}
+          - id: heathrow_own_rules
+            env: scenarios/scn-006-heathrow-swarm.yaml
+            episodes: 10
+            success_threshold: 0.5
+            bft_council: none
+            sigil_per_episode: 50
     """).lstrip())
-    stage = load_curriculum(cur).stages[0]
+    stage, own = load_curriculum(cur).stages
+    # The scenario's council and audit rules apply where the stage sets none; a stage's own win.
+    assert (stage.bft_council, stage.audit_every) == ("required", 1)
+    assert (own.bft_council, own.audit_every) == ("none", 50)
     built = build_stage_env(stage.env, stage.overrides.env, cur, rewards=stage.rewards)
     assert built.scenario_digest and built.scenario_path.name == "scn-006-heathrow-swarm.yaml"
     assert int(built.params.episode_ticks) == 50

@@ -5,7 +5,9 @@ file's folder, else the working directory), an episode budget, the gate (``succe
 parameters start (``init_from``), reward weights on top of the family profile (``rewards``:
 term -> weight, null for the registry's default), overrides of learner hyperparameters and env parameters,
 whether release needs the council (``bft_council``) and how many episodes go in one audit record
-(``audit_every``; the brochure's ``sigil_per_episode`` is accepted as an alias).
+(``audit_every``; the brochure's ``sigil_per_episode`` is accepted as an alias). A stage on a
+scenario file that leaves those two unset takes them from the scenario's own ``council.review``
+and ``audit.emit_per_episode`` when the scenario sets them; a stage's own value wins.
 """
 
 from __future__ import annotations
@@ -88,4 +90,41 @@ def load_curriculum(path: str | Path) -> Curriculum:
                 fix=f"use one of {sorted(seen) or 'the earlier stages (none here)'} or null",
             )
         seen.add(stage.id)
+    curriculum.stages = [_with_scenario_rules(stage, path) for stage in curriculum.stages]
     return curriculum
+
+
+SCENARIO_SUFFIXES = (".yaml", ".yml")
+
+
+def names_scenario_file(env: str) -> bool:
+    return env.endswith(SCENARIO_SUFFIXES)
+
+
+def resolve_scenario(env: str, curriculum_file: Path) -> Path:
+    """A scenario path relative to the curriculum file's folder, else to the working directory
+    (so ``scenarios/scn-006-....yaml`` works from the repository root)."""
+    given = Path(env)
+    candidates = [given] if given.is_absolute() else [Path(curriculum_file).parent / given, Path.cwd() / given]
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise UserError(
+        f"scenario file {env!r} not found (looked in {', '.join(str(c) for c in candidates)})",
+        file=curriculum_file, field="env", fix="give the path relative to the curriculum file's folder or the working directory, or a registered env id",
+    )
+
+
+def _with_scenario_rules(stage: Stage, curriculum_file: str | Path) -> Stage:
+    """The stage with the scenario's council and audit rules where the stage sets none."""
+    if not names_scenario_file(stage.env):
+        return stage
+    from ..scenario.schema import load_scenario
+
+    scenario = load_scenario(resolve_scenario(stage.env, Path(curriculum_file))).scenario
+    update = {}
+    if "bft_council" not in stage.model_fields_set and "council" in scenario.model_fields_set and "review" in scenario.council.model_fields_set:
+        update["bft_council"] = scenario.council.review
+    if "audit_every" not in stage.model_fields_set and "audit" in scenario.model_fields_set and "emit_per_episode" in scenario.audit.model_fields_set:
+        update["audit_every"] = scenario.audit.emit_per_episode
+    return stage.model_copy(update=update) if update else stage

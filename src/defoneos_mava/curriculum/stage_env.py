@@ -23,6 +23,7 @@ from ..envs.registry import make
 from ..errors import UserError
 from ..scenario.build import build_env, load_scenario
 from ..struct import replace
+from .schema import names_scenario_file, resolve_scenario
 
 _STRUCTURAL = {"sensors", "task", "team_mask", "adversary_mask", "shield"}
 
@@ -67,33 +68,12 @@ def apply_env_overrides(params: EnvParams, overrides: dict[str, Any], file: Path
     return params
 
 
-SCENARIO_SUFFIXES = (".yaml", ".yml")
-
-
 @dataclasses.dataclass(frozen=True)
 class StageEnv:
     env: SwarmEnv
     params: EnvParams
     scenario_path: Path | None = None  # the scenario file, when the stage names one
     scenario_digest: str | None = None  # its sha256 (audit records cite it)
-
-
-def names_scenario_file(env: str) -> bool:
-    return env.endswith(SCENARIO_SUFFIXES)
-
-
-def resolve_scenario(env: str, curriculum_file: Path) -> Path:
-    """A scenario path relative to the curriculum file's folder, else to the working directory
-    (so ``scenarios/scn-006-....yaml`` works from the repository root)."""
-    given = Path(env)
-    candidates = [given] if given.is_absolute() else [Path(curriculum_file).parent / given, Path.cwd() / given]
-    for path in candidates:
-        if path.is_file():
-            return path
-    raise UserError(
-        f"scenario file {env!r} not found (looked in {', '.join(str(c) for c in candidates)})",
-        file=curriculum_file, field="env", fix="give the path relative to the curriculum file's folder or the working directory, or a registered env id",
-    )
 
 
 def build_stage_env(

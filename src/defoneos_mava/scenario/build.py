@@ -10,7 +10,6 @@ above the origin's ground, so NED down is ``-alt_m``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 from pathlib import Path
 from typing import Any
@@ -36,8 +35,7 @@ from ..errors import UserError
 from ..sim import geo
 from ..sim.environment import perfect_sensors
 from ..struct import replace
-from ..yamlio import read_yaml, validate
-from .schema import GeoPoint, Scenario, parse_composition
+from .schema import GeoPoint, LoadedScenario, Scenario, load_scenario, parse_composition  # noqa: F401 (load_scenario: re-exported)
 
 # Red behaviours as the families' own parameters (docs/scenarios.md).
 BEHAVIOUR_PARAMS: dict[str, dict[str, float]] = {
@@ -48,21 +46,6 @@ BEHAVIOUR_PARAMS: dict[str, dict[str, float]] = {
     "ground_threat": {},
     "self_play": {},
 }
-
-
-@dataclasses.dataclass(frozen=True)
-class LoadedScenario:
-    scenario: Scenario
-    path: Path
-    lines: dict
-    digest: str  # sha256 of the file's bytes (audit records cite it)
-
-
-def load_scenario(path: str | Path) -> LoadedScenario:
-    path = Path(path)
-    data, lines = read_yaml(path)
-    scenario = validate(Scenario, data, file=path, lines=lines)
-    return LoadedScenario(scenario, path, lines, hashlib.sha256(path.read_bytes()).hexdigest())
 
 
 def to_ned(points: list[GeoPoint] | list[Any], origin: GeoPoint) -> np.ndarray:

@@ -13,10 +13,15 @@ fallback), ``success_criteria`` (a human sentence beside a machine-checkable pre
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import re
+from pathlib import Path
 from typing import Any, Literal
 
 import pydantic
+
+from ..yamlio import read_yaml, validate
 
 Strict = pydantic.ConfigDict(extra="forbid")
 
@@ -261,3 +266,19 @@ class Scenario(pydantic.BaseModel):
 
 def as_dict(scenario: Scenario) -> dict[str, Any]:
     return scenario.model_dump(mode="json")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedScenario:
+    scenario: Scenario
+    path: Path
+    lines: dict
+    digest: str  # sha256 of the file's bytes (audit records cite it)
+
+
+def load_scenario(path: str | Path) -> LoadedScenario:
+    """Read and validate a scenario file (no JAX: curriculum loading and the council use it)."""
+    path = Path(path)
+    data, lines = read_yaml(path)
+    scenario = validate(Scenario, data, file=path, lines=lines)
+    return LoadedScenario(scenario, path, lines, hashlib.sha256(path.read_bytes()).hexdigest())
