@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,6 +28,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-seconds", type=float, default=None, help="end the episode after this many seconds (default: the scenario's duration)")
     p.add_argument("--log", type=Path, default=None, help="MCAP flight log (default: runs/fly/<scenario id>-<UTC time>.mcap)")
     p.add_argument("--report", type=Path, default=None, help="also write the summary as JSON here")
+    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="also write the episode's telemetry in Foxglove's schemas (LocationFix, FrameTransforms, SceneUpdate, Log; see docs/views.md)")
     p.add_argument("--compare", action="store_true", help="fly the same seeded episode in the JAX env and report the RMS position difference")
     p.add_argument("--connect-timeout", type=float, default=30.0, help="wall seconds to wait for every vehicle's heartbeat")
     p.add_argument("--rewards", type=Path, default=None, help="reward registry (default: rewards/registry.yaml)")
@@ -45,6 +47,8 @@ def main(argv: list[str] | None = None) -> dict:
     from .scenario.build import build_env, load_scenario
     from .sim.geo import GeoOrigin
 
+    if args.record is not None:
+        _check_record_path(args.record)
     loaded = load_scenario(args.scenario)
     env, params = build_env(loaded, args.rewards)
     if args.endpoints:
@@ -59,15 +63,23 @@ def main(argv: list[str] | None = None) -> dict:
     origin = loaded.scenario.origin
     log_path = args.log or Path("runs") / "fly" / f"{loaded.scenario.id}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
     log = FlightLog(log_path)
+    recorder = None
+    if args.record is not None:
+        from .views.track import TrackRecorder
+
+        recorder = TrackRecorder(env, title=f"{loaded.scenario.id} flight, seed {args.seed} episode {args.episode}", origin=(origin.lat, origin.lon, origin.alt_m))
+    result = None
     ok = False
     try:
         log.write("/event", {"text": "start", "scenario": str(loaded.path), "scenario_sha256": loaded.digest, "policy": policy.name, "policy_sha256": policy.digest, "seed": args.seed, "episode": args.episode})
-        result = fly(env, params, policy, GeoOrigin(origin.lat, origin.lon, origin.alt_m), config, log)
+        result = fly(env, params, policy, GeoOrigin(origin.lat, origin.lon, origin.alt_m), config, log, recorder)
         summary = {
             "scenario": loaded.scenario.id, "policy": policy.name, "seed": args.seed, "episode": args.episode, "vehicles": args.vehicles,
             "mission": {"success": result.trace.success, "steps": result.trace.steps, "seconds": result.trace.steps * TICK_S, "team_return": result.trace.team_return, "late_decisions": result.trace.late_decisions},
             "log": str(log_path),
         }
+        if recorder is not None:
+            summary["record"] = str(args.record)
         if args.compare:
             ref = reference_episode(env, params, policy, args.seed, args.episode, max_ticks)
             summary["jax_reference"] = {"success": ref.success, "steps": ref.steps, "team_return": ref.team_return,
@@ -78,6 +90,14 @@ def main(argv: list[str] | None = None) -> dict:
         log.close(keep=True)
         if not ok:
             print(f"flight log (incomplete flight): {log_path}", file=sys.stderr)
+        if recorder is not None and len(recorder):
+            # Kept after a failed flight too, like the flight log: that is when it is looked at.
+            from .views.foxglove import write_mcap
+
+            flown = result.origin if result is not None and result.origin is not None else None
+            write_mcap(recorder.track(origin=(flown.lat, flown.lon, flown.alt) if flown else None), args.record, epoch_ns=recorder.started_wall_ns)  # the episode's clock from its first decision's wall time
+            if not ok:
+                print(f"Foxglove telemetry (incomplete flight): {args.record}", file=sys.stderr)
     if args.report:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(summary, indent=2) + "\n")
@@ -88,6 +108,21 @@ def main(argv: list[str] | None = None) -> dict:
         line += f"; JAX episode: {'success' if r['success'] else 'no success'} after {r['steps'] * TICK_S:.1f} s, RMS position difference {r['rms_position_difference_m']:.2f} m"
     print(line)
     return summary
+
+
+def _check_record_path(path: Path) -> None:
+    """Fail before flying, not after landing, when the recording cannot be written."""
+    if path.suffix != ".mcap":
+        raise UserError("must name an .mcap file", file=path, field="--record")
+    if path.is_dir():
+        raise UserError("is a folder", file=path, field="--record", fix="name a file, e.g. flight.mcap")
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UserError(f"cannot create the folder ({err.strerror})", file=folder, field="--record") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError("the folder is not writable", file=folder, field="--record")
 
 
 if __name__ == "__main__":

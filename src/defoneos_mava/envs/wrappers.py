@@ -35,6 +35,51 @@ def _obs_space(shape: tuple[int, ...]) -> spaces.Box:
     return spaces.Box(-np.inf, np.inf, shape, np.float32)
 
 
+RENDER_MODES = ("telemetry", "cesium")
+
+
+class _Renderer:
+    """``render_mode`` for the host-stepped faces: "telemetry" gives the HUD frame (an RGB
+    array) of the episode so far, "cesium" its CZML document, None or "none" nothing. The
+    states the env saw since its last reset are kept on the host as a ``views.TrackRecorder``
+    (only when rendering: no cost otherwise)."""
+
+    def __init__(self, env: SwarmEnv, env_id: str, render_mode: str | None) -> None:
+        if render_mode not in (*RENDER_MODES, None, "none"):
+            raise ValueError(f"render_mode {render_mode!r} is not one of {', '.join(repr(m) for m in (*RENDER_MODES, None, 'none'))}")
+        self.mode = None if render_mode == "none" else render_mode
+        self._env, self._env_id = env, env_id
+        self._recorder = None
+
+    def reset(self, state: EnvState) -> None:
+        if self.mode is None:
+            return
+        if self._recorder is None:
+            from ..views.track import TrackRecorder
+
+            self._recorder = TrackRecorder(self._env, title=self._env_id)
+        self._recorder.clear()
+        self._recorder.add(state)
+
+    def step(self, state: EnvState) -> None:
+        if self.mode is not None and self._recorder is not None:
+            self._recorder.add(state)
+
+    def render(self):
+        if self.mode is None:
+            return None
+        if self._recorder is None or not len(self._recorder):
+            raise RuntimeError("nothing to render yet: call reset() first")
+        track = self._recorder.track()
+        if self.mode == "telemetry":
+            from ..views.hud import hud_frame
+
+            return hud_frame(track, -1)
+        from ..views.czml import track_to_czml  # "cesium"
+
+        return track_to_czml(track)
+
+
 def _seed_key(seed: int | None, fallback: np.random.Generator) -> jax.Array:
     return jax.random.PRNGKey(int(fallback.integers(2**31)) if seed is None else int(seed))
 
@@ -42,10 +87,12 @@ def _seed_key(seed: int | None, fallback: np.random.Generator) -> jax.Array:
 class GymSwarmEnv(gymnasium.Env):
     """A single-agent registered id (``hover-v0``, ``waypoint-v0``) as a Gymnasium env."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 20}
 
-    def __init__(self, env_id: str = "hover-v0") -> None:
+    def __init__(self, env_id: str = "hover-v0", render_mode: str | None = None) -> None:
         self.env, self.params = make(env_id)
+        self._renderer = _Renderer(self.env, env_id, render_mode)
+        self.render_mode = self._renderer.mode
         if self.env.n_agents != 1:
             raise ValueError(f"{env_id} has {self.env.n_agents} agents; use SwarmParallelEnv (PettingZoo)")
         self.observation_space = _obs_space((self.env.obs_size,))
@@ -60,14 +107,20 @@ class GymSwarmEnv(gymnasium.Env):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self._state = self._reset(_seed_key(seed, self._rng), self.params)
+        self._renderer.reset(self._state)
         return np.asarray(self._state.obs.agents_view[0], np.float32), {}
 
     def step(self, action):
         assert self._state is not None, "call reset() first"
         self._state = self._step(self._state, jnp.asarray(action, jnp.float32)[None])
+        self._renderer.step(self._state)
         s = self._state
         info = {"success": bool(s.success)}
         return np.asarray(s.obs.agents_view[0], np.float32), float(s.reward[0]), bool(s.done), bool(s.truncated), info
+
+    def render(self):
+        """The HUD frame (``render_mode="telemetry"``) or CZML (``"cesium"``) of the episode so far."""
+        return self._renderer.render()
 
 
 class SwarmVectorEnv(gymnasium.vector.VectorEnv):
@@ -116,10 +169,12 @@ class SwarmParallelEnv(ParallelEnv):
     """Any registered id through PettingZoo's parallel API; agents are ``drone_0`` ... and leave
     ``agents`` when they crash or the episode ends. ``state()`` is the critic's global state."""
 
-    metadata = {"render_modes": [], "name": "defoneos_swarm"}
+    metadata = {"render_modes": list(RENDER_MODES), "name": "defoneos_swarm", "render_fps": 20}
 
-    def __init__(self, env_id: str = "formation-v0") -> None:
+    def __init__(self, env_id: str = "formation-v0", render_mode: str | None = None) -> None:
         self.env, self.params = make(env_id)
+        self._renderer = _Renderer(self.env, env_id, render_mode)
+        self.render_mode = self._renderer.mode
         n = self.env.n_agents
         self.possible_agents = [f"drone_{i}" for i in range(n)]
         self.agents: list[str] = []
@@ -145,6 +200,7 @@ class SwarmParallelEnv(ParallelEnv):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self._state = self._reset(_seed_key(seed, self._rng), self.params)
+        self._renderer.reset(self._state)
         mask = np.asarray(self._state.obs.action_mask)
         self.agents = [a for i, a in enumerate(self.possible_agents) if mask[i]]
         return self._observations(), {a: {} for a in self.agents}
@@ -155,6 +211,7 @@ class SwarmParallelEnv(ParallelEnv):
         for a, v in actions.items():
             act[int(a.split("_")[1])] = v
         self._state = self._step(self._state, jnp.asarray(act))
+        self._renderer.step(self._state)
         s = self._state
         over_done, over_trunc = bool(s.done), bool(s.truncated)
         flying = np.asarray(s.obs.action_mask)
@@ -170,6 +227,10 @@ class SwarmParallelEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         return np.asarray(self._state.obs.global_state, np.float32)
+
+    def render(self):
+        """The HUD frame (``render_mode="telemetry"``) or CZML (``"cesium"``) of the episode so far."""
+        return self._renderer.render()
 
 
 # -- Jumanji / Mava shape -----------------------------------------------------------------------

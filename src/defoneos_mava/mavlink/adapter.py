@@ -169,6 +169,7 @@ class FlightResult:
     trace: EpisodeTrace
     vehicle_seconds: float
     log_messages: int
+    origin: GeoOrigin | None = None  # the mission frame flown (the scenario's, at the home altitude)
 
 
 class Fleet:
@@ -291,8 +292,10 @@ class Fleet:
         return all(all(k in link.latest for k in need) for link in self.links)
 
 
-def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOrigin, config: FlyConfig, log: FlightLog | None = None) -> FlightResult:
-    """Fly one seeded episode on the vehicles at ``config.endpoints``; always try to land."""
+def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOrigin, config: FlyConfig, log: FlightLog | None = None, recorder=None) -> FlightResult:
+    """Fly one seeded episode on the vehicles at ``config.endpoints``; always try to land.
+    ``recorder`` (a ``views.TrackRecorder``) is handed every state of the episode, from the
+    reset state on, so the flight can be drawn as a Track (``fly --record``)."""
     if env.n_adversaries:
         raise UserError("this family has red drones, which the adapter cannot fly or sense over MAVLink", field="--scenario", fix="fly a cooperative family (hover, waypoint, formation, search, patrol)")
     if len(config.endpoints) != env.n_agents:
@@ -307,6 +310,8 @@ def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOr
         # decisions would leave the vehicles flying the first command for as long as XLA takes.
         mirror = Mirror(env, params, config.seed, config.episode)
         policy.decide(mirror.state), policy.decide(mirror.warm)
+        if recorder is not None:
+            recorder.warm(mirror.warm)  # its compile too: mid-episode it would stall the stream
         starts = mirror.start_positions()
         fleet.wait_until(fleet.has_telemetry, "position and attitude telemetry from every vehicle", config.connect_timeout_s, wall=True)
         home_alt = fleet.links[0].latest["GLOBAL_POSITION_INT"].alt / 1000.0 - fleet.links[0].latest["GLOBAL_POSITION_INT"].relative_alt / 1000.0
@@ -335,12 +340,12 @@ def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOr
         fleet.wait_until(steer_to_start, "reaching the episode's start points", config.phase_timeout_s)
         fleet.event("episode start", starts=starts)
 
-        trace = _episode(fleet, mirror, policy, env, config, log)
+        trace = _episode(fleet, mirror, policy, env, config, log, recorder)
         fleet.event("episode end", success=trace.success, steps=trace.steps, team_return=trace.team_return)
         fleet.setpoints[:] = 0.0
         _land(fleet, config)
         flying = False
-        return FlightResult(trace, fleet.vehicle_time(), log.messages if log else 0)
+        return FlightResult(trace, fleet.vehicle_time(), log.messages if log else 0, fleet.origin)
     finally:
         if flying:  # an error mid-flight: ask every vehicle still heard from to land
             for link in fleet.links:
@@ -348,9 +353,11 @@ def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOr
         fleet.close()
 
 
-def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config: FlyConfig, log: FlightLog | None) -> EpisodeTrace:
+def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config: FlyConfig, log: FlightLog | None, recorder=None) -> EpisodeTrace:
     ticks = int(mirror.state.params.episode_ticks) if config.max_ticks is None else min(config.max_ticks, int(mirror.state.params.episode_ticks))
     state = mirror.state
+    if recorder is not None:
+        recorder.add(state)
     positions = [np.asarray(state.sim.pos[: env.n_agents])]
     mirror.prime(fleet.drones())
     # Step t: act on state t (from reset, then from telemetry), wait one tick of vehicle time,
@@ -374,6 +381,8 @@ def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config
         drones = fleet.drones()
         state = mirror.advance(drones, shielded)
         positions.append(np.asarray(state.sim.pos[: env.n_agents]))
+        if recorder is not None:
+            recorder.add(state)
         if log:
             for i, link in enumerate(fleet.links):
                 log.write("/telemetry", {"vehicle": i, "sysid": link.sysid, "pos": drones.pos[i], "vel": drones.vel[i], "quat": drones.quat[i], "mode": link.mode, "armed": link.armed}, fleet.vehicle_time())

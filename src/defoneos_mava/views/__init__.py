@@ -2,6 +2,6 @@
 ``Track`` (an episode as host arrays: positions, attitudes, events, zones, the geodetic origin)
 and knows nothing of JAX; ``track.record_episode`` makes a Track from a simulated episode."""
 
-from .track import DEFAULT_ORIGIN, Event, Track, Zone, record_episode
+from .track import DEFAULT_ORIGIN, Event, Track, TrackRecorder, Zone, record_episode
 
-__all__ = ["DEFAULT_ORIGIN", "Event", "Track", "Zone", "record_episode"]
+__all__ = ["DEFAULT_ORIGIN", "Event", "Track", "TrackRecorder", "Zone", "record_episode"]

@@ -10,6 +10,7 @@ only, so a live MAVLink flight and a replayed episode draw the same way.
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Literal
 
 import jax
@@ -93,17 +94,7 @@ def record_episode(env, params, policy, key: jax.Array, *, title: str, origin: t
     the reset state to the last."""
     ticks = int(params.episode_ticks)
     terms = _event_terms(env)
-    n = env.n_agents
-
-    def frame(s):
-        fly = jnp.concatenate([s.params.team_mask, s.params.adversary_mask]) & ~s.sim.crashed
-        ended = s.done | s.truncated
-        # The state keeps the tick's signals less the built-ins; they follow from the state.
-        signals = {**s.signals, "elapsed_seconds": s.step.astype(jnp.float32) * TICK_S, "max_seconds": s.params.episode_ticks.astype(jnp.float32) * TICK_S,
-                   "episode_end": ended.astype(jnp.float32), "success": s.success.astype(jnp.float32)}
-        fired = jnp.stack([jnp.where(s.params.team_mask, jnp.broadcast_to(expr(signals), (n,)), 0.0) for _, expr in terms], -1) if terms else jnp.zeros((n, 0))
-        return dict(pos=s.sim.pos, vel=s.sim.vel, quat=s.sim.quat, soc=s.sim.soc, flying=fly, crashed=s.sim.crashed,
-                    fired=fired, ended=ended, done=s.done, success=s.success, step=s.step)
+    frame = lambda s: _frame(env, terms, s)
 
     @jax.jit
     def run(key):
@@ -121,36 +112,100 @@ def record_episode(env, params, policy, key: jax.Array, *, title: str, origin: t
     frames, last_step, keep_out, airspace = jax.device_get(run(key))
     length = int(last_step) + 1
     f = {k: np.asarray(v)[:length] for k, v in frames.items()}
-    t = f["step"].astype(np.float64) * TICK_S
-    team = tuple(["blue"] * n + ["red"] * env.n_adversaries)
-    names = tuple(f"{side}-{i}" for side, i in zip(team, list(range(n)) + list(range(env.n_adversaries))))
-    events = _events(t, f, terms, names)
+    team, names = _names(env)
+    return _track(title, origin, f, [name for name, _ in terms], names, team, keep_out, airspace)
+
+
+def _frame(env, terms, s) -> dict:
+    """What a track keeps of one state (traceable: ``record_episode`` folds it into buffers
+    inside the rollout, ``TrackRecorder`` jits it for states it is handed one by one)."""
+    n = env.n_agents
+    fly = jnp.concatenate([s.params.team_mask, s.params.adversary_mask]) & ~s.sim.crashed
+    ended = s.done | s.truncated
+    # The state keeps the tick's signals less the built-ins; they follow from the state.
+    signals = {**s.signals, "elapsed_seconds": s.step.astype(jnp.float32) * TICK_S, "max_seconds": s.params.episode_ticks.astype(jnp.float32) * TICK_S,
+               "episode_end": ended.astype(jnp.float32), "success": s.success.astype(jnp.float32)}
+    fired = jnp.stack([jnp.where(s.params.team_mask, jnp.broadcast_to(expr(signals), (n,)), 0.0) for _, expr in terms], -1) if terms else jnp.zeros((n, 0))
+    return dict(pos=s.sim.pos, vel=s.sim.vel, quat=s.sim.quat, soc=s.sim.soc, flying=fly, crashed=s.sim.crashed,
+                fired=fired, ended=ended, done=s.done, success=s.success, step=s.step)
+
+
+def _names(env) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    team = tuple(["blue"] * env.n_agents + ["red"] * env.n_adversaries)
+    return team, tuple(f"{side}-{i}" for side, i in zip(team, list(range(env.n_agents)) + list(range(env.n_adversaries))))
+
+
+def _track(title, origin, frames: dict, terms: list[str], names, team, keep_out, airspace, *, ended: bool = True) -> Track:
+    t = frames["step"].astype(np.float64) * TICK_S
     zones, ceiling = _zones(airspace, np.asarray(keep_out))
     return Track(
         title=title, origin=tuple(origin) if origin else DEFAULT_ORIGIN, origin_is_default=origin is None,
-        t=t, pos=f["pos"], vel=f["vel"], quat=f["quat"], soc=f["soc"], flying=f["flying"], team=team, names=names,
-        events=tuple(events), zones=tuple(zones), ceiling_m=ceiling,
+        t=t, pos=frames["pos"], vel=frames["vel"], quat=frames["quat"], soc=frames["soc"], flying=frames["flying"], team=team, names=names,
+        events=tuple(_events(t, frames, terms, names, ended=ended)), zones=tuple(zones), ceiling_m=ceiling,
     )
 
 
-def _events(t, f, terms, names) -> list[Event]:
+class TrackRecorder:
+    """A Track built from states handed over one at a time, for an episode that is not one
+    jitted rollout: a Gymnasium/PettingZoo env stepped from Python (its ``render``), a live
+    MAVLink flight (``fly --record``). ``add(state)`` keeps the state's frame on the host;
+    ``track()`` is the episode so far (its end event only once the last state is done)."""
+
+    def __init__(self, env, *, title: str, origin: tuple[float, float, float] | None = None) -> None:
+        self.env, self.title, self.origin = env, title, origin
+        self._terms = _event_terms(env)
+        self._frame = jax.jit(lambda s: _frame(env, self._terms, s))
+        self._zones_of = jax.jit(lambda s: (env.keep_out(s.params, s.task), s.params.airspace))
+        self._frames: list[dict] = []
+        self._last = None
+        self.started_wall_ns: int | None = None  # wall clock (Unix ns) at the first state: a live episode's epoch
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def clear(self) -> None:
+        self._frames, self._last, self.started_wall_ns = [], None, None
+
+    def warm(self, state) -> None:
+        """Compile the frame for ``state``'s shapes now, keeping nothing (a live flight warms
+        up on the ground, where a compile stalls no setpoint stream)."""
+        jax.block_until_ready(self._frame(state))
+        jax.block_until_ready(self._zones_of(state))
+
+    def add(self, state) -> None:
+        if not self._frames:
+            self.started_wall_ns = time.time_ns()
+        self._frames.append({k: np.asarray(v) for k, v in jax.device_get(self._frame(state)).items()})
+        self._last = state
+
+    def track(self, *, origin: tuple[float, float, float] | None = None) -> Track:
+        if not self._frames:
+            raise ValueError("no states recorded yet: call reset() (or add a state) first")
+        frames = {k: np.stack([f[k] for f in self._frames]) for k in self._frames[0]}
+        keep_out, airspace = jax.device_get(self._zones_of(self._last))
+        team, names = _names(self.env)
+        return _track(self.title, origin or self.origin, frames, [name for name, _ in self._terms], names, team, keep_out, airspace, ended=bool(frames["ended"][-1]))
+
+
+def _events(t, f, terms: list[str], names, *, ended: bool = True) -> list[Event]:
     events: list[Event] = []
     fired = f["fired"]  # (T, N, E)
     on = fired != 0
     rising = on & ~np.concatenate([np.zeros_like(on[:1]), on[:-1]])  # a term that holds for ticks is one event
     for ti, di, ei in zip(*np.nonzero(rising)):
-        term = terms[ei][0]
+        term = terms[ei]
         events.append(Event(float(t[ti]), term, int(di), f"{names[di]}: {term} ({float(fired[ti, di, ei]):g})"))
     crashed = f["crashed"]
     for ti, di in zip(*np.nonzero(crashed[1:] & ~crashed[:-1])):
         events.append(Event(float(t[ti + 1]), "crash", int(di), f"{names[di]} crashed"))
     end = t[-1]
-    if f["success"][-1]:
-        events.append(Event(float(end), "success", -1, "mission success"))
-    elif f["done"][-1]:
-        events.append(Event(float(end), "failure", -1, "episode terminated without success"))
-    else:
-        events.append(Event(float(end), "time_limit", -1, "time limit reached"))
+    if ended:  # an episode still under way (a live flight, a stepped env) has no end event yet
+        if f["success"][-1]:
+            events.append(Event(float(end), "success", -1, "mission success"))
+        elif f["done"][-1]:
+            events.append(Event(float(end), "failure", -1, "episode terminated without success"))
+        else:
+            events.append(Event(float(end), "time_limit", -1, "time limit reached"))
     return sorted(events, key=lambda e: (e.t, e.drone, e.kind))
 
 
