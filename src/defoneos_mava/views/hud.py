@@ -61,7 +61,7 @@ class _Hud:
 
     def _map(self) -> None:
         track, ax = self.track, self.map
-        ax.set_aspect("equal", adjustable="datalim")  # square metres, the panel filled
+        ax.set_aspect("equal")  # square metres
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
         ax.grid(True, linewidth=0.3)
