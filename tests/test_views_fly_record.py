@@ -49,7 +49,7 @@ def test_fly_records_the_flight_in_foxglove_schemas(tmp_path):
         np.testing.assert_allclose([m.altitude for _, m in fixes], alt, atol=0.05)
 
 
-@pytest.mark.parametrize("name, message", [("flight.json", "must name an .mcap file"), ("file/flight.mcap", "cannot create the folder")])
+@pytest.mark.parametrize("name, message", [("flight.json", "must name an .mcap file"), ("file/flight.mcap", "exists and is not a folder"), ("file/sub/flight.mcap", "cannot create the folder")])
 def test_fly_refuses_a_record_path_it_could_not_write_before_connecting(tmp_path, capsys, name, message):
     from defoneos_mava import fly
 

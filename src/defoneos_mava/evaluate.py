@@ -4,11 +4,11 @@ through a scenario's seeded episodes and report its success criteria, rewards an
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 from .errors import UserError, exit_on_user_error
+from .fileio import unwritable_folder_reason
 
 
 def parser() -> argparse.ArgumentParser:
@@ -73,15 +73,9 @@ def _check_record(args) -> int:
         raise UserError(f"must be at least 1, not {k}", field="--record-episodes", fix="leave it out to record episode 0 only")
     if k > args.episodes:
         raise UserError(f"{k} episodes to record but only {args.episodes} evaluated", field="--record-episodes", fix=f"pass at most --record-episodes {args.episodes}")
-    folder = args.record
-    if folder.exists() and not folder.is_dir():
-        raise UserError("exists and is not a folder", file=folder, field="--record")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UserError(f"cannot create the folder ({err.strerror})", file=folder, field="--record") from None
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError("the folder is not writable", file=folder, field="--record", fix="pick a folder you can write to")
+    reason = unwritable_folder_reason(args.record)
+    if reason:
+        raise UserError(reason, file=args.record, field="--record", fix="pick a folder you can write to")
     return k
 
 
@@ -95,6 +89,7 @@ def _record(env, params, policy, loaded, seed: int, episodes: int, folder: Path)
 
     o = loaded.scenario.origin
     root = jax.random.PRNGKey(seed)
+    folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for i in range(episodes):
         track = record_episode(env, params, policy, jax.random.fold_in(root, i), title=f"{loaded.scenario.id} seed {seed} episode {i}", origin=(o.lat, o.lon, o.alt_m))

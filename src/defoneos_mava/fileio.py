@@ -66,3 +66,18 @@ def write_new_private(path: str | Path, data: bytes) -> bool:
         os.unlink(tmp)
     fsync_dir(path.parent)
     return True
+
+
+def unwritable_folder_reason(folder: str | Path) -> str | None:
+    """Why files could not be written into ``folder`` (which may not exist yet), or None when
+    they could: checked up front, creating nothing, so a command can refuse a bad output folder
+    before it does any work and leave nothing behind."""
+    folder = Path(folder)
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        return "exists and is not a folder" if probe == folder else f"cannot create the folder: {probe} is not a folder"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return "the folder is not writable" if probe == folder else f"cannot create the folder: {probe} is not writable"
+    return None

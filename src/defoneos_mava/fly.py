@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 from .errors import UserError, exit_on_user_error
+from .fileio import unwritable_folder_reason
 
 
 def parser() -> argparse.ArgumentParser:
@@ -116,13 +116,9 @@ def _check_record_path(path: Path) -> None:
         raise UserError("must name an .mcap file", file=path, field="--record")
     if path.is_dir():
         raise UserError("is a folder", file=path, field="--record", fix="name a file, e.g. flight.mcap")
-    folder = path.parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UserError(f"cannot create the folder ({err.strerror})", file=folder, field="--record") from None
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError("the folder is not writable", file=folder, field="--record")
+    reason = unwritable_folder_reason(path.parent)
+    if reason:
+        raise UserError(reason, file=path.parent, field="--record", fix="pick a folder you can write to")
 
 
 if __name__ == "__main__":

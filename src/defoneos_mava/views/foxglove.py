@@ -107,6 +107,7 @@ def track_mcap(track: Track, *, epoch_ns: int = SIM_EPOCH_NS) -> bytes:
 def write_mcap(track: Track, path: str | Path, *, epoch_ns: int = SIM_EPOCH_NS) -> Path:
     """Write ``track``'s MCAP file atomically (a reader sees no file or all of it)."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, track_mcap(track, epoch_ns=epoch_ns))
     return path
 
