@@ -51,7 +51,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap_protobuf.writer import Writer
 
 from ..fileio import atomic_write
-from .track import Event, Track, Zone
+from .track import Event, Track
 
 SIM_EPOCH_NS = 946_684_800 * 10**9  # 2000-01-01T00:00:00Z: the clock simulated episodes hang from
 WORLD_FRAME = "enu"  # Foxglove's 3D panel is z-up; the episode's NED frame hangs below it
