@@ -92,3 +92,32 @@ def test_replay_cli_exit_codes(two_stage_run, capsys):
     with pytest.raises(SystemExit) as done:
         main([str(two_stage_run / "nope"), "--episode", "0"])
     assert done.value.code == 2
+
+
+def test_replay_cli_writes_the_episode_as_czml_and_a_viewer_folder(two_stage_run, tmp_path, capsys):
+    import json
+    import os
+
+    from defoneos_mava.replay import main
+    from defoneos_mava.views.viewer import CZML_NAME, default_dist
+
+    out = tmp_path / "episode-5.czml"
+    # The viewer folder needs the built page (scripts/viewer); DEFONEOS_SKIP_BROWSER=1 marks a
+    # machine without npm, where only the CZML is checked.
+    viewer = None if os.environ.get("DEFONEOS_SKIP_BROWSER") == "1" and not (default_dist() / "index.html").is_file() else tmp_path / "viewer"
+    with pytest.raises(SystemExit) as done:
+        main([str(two_stage_run / "run"), "--episode", "5", "--czml", str(out), *(["--viewer", str(viewer)] if viewer else [])])
+    assert done.value.code == 0  # the digest check still decides the exit status
+    printed = capsys.readouterr().out
+    assert printed.startswith("MATCH: s1 gate attempt 1 episode 5") and f"czml: {out}" in printed
+    packets = json.loads(out.read_text())
+    assert packets[0]["id"] == "document" and packets[0]["name"] == "s1 gate attempt 1 episode 5"
+    assert "no geodetic anchor" in packets[0]["description"]  # stage envs hang from lat 0, lon 0
+    drones = [p for p in packets if p["id"].startswith("drone/")]
+    assert drones and {p["id"] for p in drones} >= {"drone/blue-0"}
+    ticks = len(drones[0]["position"]["cartographicDegrees"]) // 4
+    assert 2 <= ticks <= 61 and all(len(p["position"]["cartographicDegrees"]) == ticks * 4 for p in drones)
+    assert any(p["id"].startswith("event/") for p in packets)  # at least the episode's end
+    if viewer:
+        assert (viewer / CZML_NAME).read_text() == out.read_text() and (viewer / "Cesium" / "Cesium.js").is_file()
+        assert f"viewer: {viewer}" in printed and "index.html?czml=episode.czml" in printed
