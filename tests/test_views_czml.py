@@ -273,6 +273,16 @@ def test_viewer_plays_the_czml_in_headless_chromium(served_viewer, track, tmp_pa
             page.goto(f"{base}/index.html?czml=missing.czml")
             page.wait_for_function("window.czmlLoaded || window.czmlError", timeout=30_000)
             assert "missing.czml" in page.evaluate("window.czmlError") and page.locator("#status.error").is_visible()
+
+            # A file dropped onto the page replaces the failed one.
+            page.evaluate("""(text) => {
+                const files = new DataTransfer();
+                files.items.add(new File([text], "dropped.czml", {type: "application/json"}));
+                document.body.dispatchEvent(new DragEvent("drop", {dataTransfer: files, bubbles: true, cancelable: true}));
+            }""", (folder / CZML_NAME).read_text())
+            page.wait_for_function("window.czmlLoaded || (window.czmlError && !window.czmlError.includes('missing.czml'))", timeout=30_000)
+            assert page.evaluate("window.czmlError") is None and page.evaluate("window.czmlLoaded.entities") == len(packets) - 1
+            assert not page.locator("#status.error").is_visible()
         finally:
             context.close()
     assert not outside, f"the offline viewer reached beyond localhost: {outside[:5]}"
