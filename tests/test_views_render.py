@@ -1,8 +1,10 @@
 """The Gymnasium and PettingZoo faces' ``render_mode``: "telemetry" draws the HUD of the episode
-so far from the states the env saw, None/"none" draws nothing, anything else is refused.
-("cesium" hands the same Track to views.czml, written on another branch: not tested here.)"""
+so far from the states the env saw, "cesium" gives the same Track as CZML, None/"none" draws
+nothing, anything else is refused."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -40,6 +42,18 @@ def test_parallel_env_telemetry_and_none():
     quiet = SwarmParallelEnv("formation-v0", render_mode="none")
     quiet.reset(seed=0)
     assert quiet.render_mode is None and quiet.render() is None and quiet._renderer._recorder is None
+
+
+def test_gym_cesium_renders_the_episode_so_far_as_czml():
+    env = GymSwarmEnv("hover-v0", render_mode="cesium")
+    env.reset(seed=1)
+    for _ in range(4):
+        env.step(np.zeros(4, np.float32))
+    packets = json.loads(env.render())
+    assert packets[0]["id"] == "document"
+    drones = [p for p in packets if "position" in p and "cartographicDegrees" in p["position"]]
+    assert len(drones) == env.env.n_agents
+    assert len(drones[0]["position"]["cartographicDegrees"]) == 5 * 4  # 5 ticks of (t, lon, lat, h)
 
 
 def test_unknown_render_mode_is_refused_by_name():
