@@ -55,3 +55,22 @@ class Flight:
 @pytest.fixture(params=AIRFRAMES)
 def airframe(request) -> str:
     return request.param
+
+
+# -- tiny curriculum runs -------------------------------------------------------------------------
+
+# The smallest learner a stage can train with on CPU in seconds: the runner, audit, export and
+# report tests all train with it.
+TINY_LEARNER = "{num_worlds: 8, rollout_len: 10, updates_per_chunk: 2, epochs: 1, minibatches: 2, actor_hidden: [32, 32], critic_hidden: [32, 32]}"
+
+
+def tiny_hover_curriculum(path: Path, name: str = "t", stage: str = "s1", *, episodes: int, threshold: float,
+                          eval_episodes: int = 10, extra: dict[str, object] | None = None) -> Path:
+    """Write a one-stage hover-v0 curriculum with the tiny learner and 100-tick episodes;
+    ``extra`` adds stage keys (``{"bft_council": "required"}``)."""
+    keys = {"episodes": episodes, "extra_episodes": 0, "success_threshold": threshold, "eval_episodes": eval_episodes, **(extra or {})}
+    lines = [f"name: {name}", "stages:", f"  - id: {stage}", "    env: hover-v0"]
+    lines += [f"    {k}: {v}" for k, v in keys.items()]
+    lines += ["    overrides:", f"      learner: {TINY_LEARNER}", "      env: {episode_ticks: 100}", ""]
+    path.write_text("\n".join(lines))
+    return path

@@ -18,6 +18,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+from conftest import tiny_hover_curriculum
 
 from defoneos_mava.council import ApprovalBundle, AuditCheckpoint, Reviewer, Roster, Statement, sign_verdict
 from defoneos_mava.council.files import write_json
@@ -250,22 +251,7 @@ def test_a_trained_run_goes_through_the_council_to_onnx(tmp_path):
     """The real trainer's run folder, the council's command line, then export (about a minute)."""
     from defoneos_mava.council.__main__ import main as council
 
-    learner = "{num_worlds: 8, rollout_len: 10, updates_per_chunk: 2, epochs: 1, minibatches: 2, actor_hidden: [32, 32], critic_hidden: [32, 32]}"
-    curriculum = tmp_path / "release.yaml"
-    curriculum.write_text(textwrap.dedent(f"""
-        name: release
-        stages:
-          - id: s7_bvr
-            env: hover-v0
-            episodes: 8
-            extra_episodes: 0
-            success_threshold: 0.01
-            eval_episodes: 10
-            bft_council: required
-            overrides:
-              learner: {learner}
-              env: {{episode_ticks: 100}}
-    """).lstrip())
+    curriculum = tiny_hover_curriculum(tmp_path / "release.yaml", "release", "s7_bvr", episodes=8, threshold=0.01, extra={"bft_council": "required"})
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "defoneos_mava.train", "--curriculum", str(curriculum), "--output", str(run), "--no-progress"]
     trained = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT, env={**os.environ, "JAX_PLATFORMS": "cpu"})

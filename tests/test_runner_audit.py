@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tiny_hover_curriculum
 
 from defoneos_mava.audit import verify_log
 from defoneos_mava.audit.segment import list_segments
@@ -20,7 +21,6 @@ from defoneos_mava.errors import UserError
 from defoneos_mava.learn import checkpoint as ckpt
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_LEARNER = "{num_worlds: 8, rollout_len: 10, updates_per_chunk: 2, epochs: 1, minibatches: 2, actor_hidden: [32, 32], critic_hidden: [32, 32]}"
 HOVER_PROFILE = "hover: {hover_hold: 20, crash: -10}"
 
 
@@ -106,22 +106,7 @@ def test_stage_may_name_a_scenario_file(tmp_path, monkeypatch):
 
 def test_run_audits_every_chunk_reweights_without_recompile_and_resumes_the_chain(tmp_path):
     registry = registry_copy(tmp_path)
-    cur = tmp_path / "tiny.yaml"
-    cur.write_text(textwrap.dedent(f"""
-        name: t
-        stages:
-          - id: s1
-            env: hover-v0
-            episodes: 40
-            extra_episodes: 0
-            success_threshold: 1.0
-            eval_episodes: 10
-            bft_council: required
-            audit_every: 25
-            overrides:
-              learner: {TINY_LEARNER}
-              env: {{episode_ticks: 100}}
-    """).lstrip())
+    cur = tiny_hover_curriculum(tmp_path / "tiny.yaml", episodes=40, threshold=1.0, extra={"bft_council": "required", "audit_every": 25})
     out = tmp_path / "run"
     cache_sizes: list[int] = []
 

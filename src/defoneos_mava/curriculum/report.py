@@ -19,7 +19,9 @@ matplotlib.use("Agg")  # files only; never a window
 import matplotlib.pyplot as plt  # noqa: E402
 from tensorboardX import SummaryWriter  # noqa: E402
 
+from ..errors import UserError, exit_on_user_error  # noqa: E402
 from ..learn.checkpoint import atomic_write_bytes  # noqa: E402
+from .report_html import write_html_report  # noqa: E402
 
 
 class MetricsLog:
@@ -64,22 +66,32 @@ def _fmt_time(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
 
-def _stage_rows(results: list[dict]) -> list[str]:
-    rows = [
-        "| stage | env | gate | episodes | env-steps | wall time | agent-steps/s | success (95 % interval) | threshold | mean reward (var) | worst 10 % | audit records |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | --- | ---: | --- | ---: | ---: |",
-    ]
+STAGE_HEADER = ("stage", "env", "gate", "episodes", "env-steps", "wall time", "agent-steps/s", "success (95 % interval)",
+                "threshold", "mean reward (var)", "worst 10 %", "audit records")
+STAGE_NUMERIC = frozenset({3, 4, 5, 6, 8, 10, 11})  # right-aligned columns
+
+
+def stage_cells(results: list[dict]) -> list[tuple[str, ...]]:
+    """One row of plain-text cells per stage: the table both report.md and report.html show."""
+    rows = []
     for r in results:
         g = r.get("gate") or {}
-        verdict = {True: "pass", False: "**not passed**"}.get(r.get("passed"), "not run")
+        verdict = {True: "pass", False: "not passed"}.get(r.get("passed"), "not run")
         success = f"{g['success_rate']:.3f} ({g['lower_bound']:.3f} to {g['upper_bound']:.3f})" if g else "-"
         reward = f"{g['mean_reward']:.3f} ({g['reward_variance']:.3f})" if g else "-"
         worst = f"{g['worst_decile_reward']:.3f}" if g else "-"
         audit = str(r["audit_records"]) if r.get("audit_records") is not None else "-"
-        rows.append(
-            f"| {r['id']} | {r['env']} | {verdict} | {r['episodes']:,} | {r['world_steps']:,} | {_fmt_time(r['wall_s'])} | "
-            f"{r['agent_steps_per_s']:.3g} | {success} | {r['threshold']:.2f} | {reward} | {worst} | {audit} |"
-        )
+        rows.append((r["id"], r["env"], verdict, f"{r['episodes']:,}", f"{r['world_steps']:,}", _fmt_time(r["wall_s"]),
+                     f"{r['agent_steps_per_s']:.3g}", success, f"{r['threshold']:.2f}", reward, worst, audit))
+    return rows
+
+
+def _stage_rows(results: list[dict]) -> list[str]:
+    align = "| " + " | ".join("---:" if i in STAGE_NUMERIC else "---" for i in range(len(STAGE_HEADER))) + " |"
+    rows = ["| " + " | ".join(STAGE_HEADER) + " |", align]
+    for cells in stage_cells(results):
+        cells = tuple("**not passed**" if c == "not passed" and i == 2 else c for i, c in enumerate(cells))
+        rows.append("| " + " | ".join(cells) + " |")
     return rows
 
 
@@ -121,7 +133,8 @@ def plot_learning_curve(records: list[dict], stage: str, path: Path) -> None:
 
 
 def write_report(run_dir: Path, run: dict, results: list[dict]) -> Path:
-    """Write ``report.md`` and ``plots/*.png`` for the stages in ``results``."""
+    """Write ``report.md``, ``report.html`` (self-contained, with the audit status and the
+    council verdict: see report_html) and ``plots/*.png`` for the stages in ``results``."""
     records = read_metrics(run_dir)
     plots = run_dir / "plots"
     plots.mkdir(parents=True, exist_ok=True)
@@ -148,15 +161,29 @@ def write_report(run_dir: Path, run: dict, results: list[dict]) -> Path:
         lines += [f"## {r['id']}", "", r.get("note", ""), "", f"![{r['id']} learning curve](plots/curve_{r['id']}.png)", ""]
     path = run_dir / "report.md"
     atomic_write_bytes(path, "\n".join(lines).encode())
+    write_html_report(run_dir, run, STAGE_HEADER, stage_cells(results), STAGE_NUMERIC, results)
     return path
 
 
+@exit_on_user_error
 def main(argv: list[str] | None = None) -> None:
     import sys
 
-    run_dir = Path((argv or sys.argv[1:])[0])
-    state = json.loads((run_dir / "results.json").read_text())
-    print(write_report(run_dir, state["run"], state["results"]))
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        raise UserError("expected one argument, the run folder", fix="python -m defoneos_mava.curriculum.report RUN_DIR")
+    run_dir = Path(args[0])
+    results_file = run_dir / "results.json"
+    if not results_file.is_file():
+        raise UserError("not found: is this a run folder?", file=results_file, fix="pass the folder the trainer wrote (it holds results.json)")
+    try:
+        state = json.loads(results_file.read_text())
+        run, results = state["run"], state["results"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise UserError(f"is not a results file the trainer wrote ({err})", file=results_file) from None
+    path = write_report(run_dir, run, results)
+    print(path)
+    print(run_dir / "report.html")
 
 
 if __name__ == "__main__":
