@@ -74,3 +74,17 @@ def tiny_hover_curriculum(path: Path, name: str = "t", stage: str = "s1", *, epi
     lines += ["    overrides:", f"      learner: {TINY_LEARNER}", "      env: {episode_ticks: 100}", ""]
     path.write_text("\n".join(lines))
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory) -> Path:
+    """One real run folder of the tiny curriculum (stage s1_hover, gate failed by design at
+    threshold 1.0: the runner still writes results, reports, the audit log and the gate's
+    replay records), shared by every module that only reads it."""
+    from defoneos_mava.curriculum.runner import RunOptions, StageFailed, run
+
+    tmp = tmp_path_factory.mktemp("tiny-run")
+    cur = tiny_hover_curriculum(tmp / "tiny.yaml", "tiny-run", "s1_hover", episodes=8, threshold=1.0)
+    with pytest.raises(StageFailed):
+        run(RunOptions(curriculum=cur, output=tmp / "run", progress=False))
+    return tmp / "run"

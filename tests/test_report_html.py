@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, tiny_hover_curriculum
+from conftest import ROOT
 from PIL import Image
 
 from defoneos_mava.audit import verify_log
@@ -24,7 +24,6 @@ from defoneos_mava.council import ApprovalBundle, AuditCheckpoint, Reviewer, Ros
 from defoneos_mava.council.files import write_json
 from defoneos_mava.council.keys import new_private_key, public_bytes
 from defoneos_mava.curriculum import report, report_html
-from defoneos_mava.curriculum.runner import RunOptions, StageFailed, run
 
 
 class Page(html.parser.HTMLParser):
@@ -58,12 +57,8 @@ def parse(path: Path) -> tuple[Page, str]:
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("report")
-    cur = tiny_hover_curriculum(tmp / "tiny.yaml", "report-test", "s1_hover", episodes=8, threshold=1.0)
-    with pytest.raises(StageFailed):  # threshold 1.0: the gate fails by design; the report is written all the same
-        run(RunOptions(curriculum=cur, output=tmp / "run", progress=False))
-    return tmp / "run"
+def run_dir(tiny_run) -> Path:
+    return tiny_run
 
 
 def test_the_page_has_the_table_the_plots_and_a_verified_audit_log(run_dir):

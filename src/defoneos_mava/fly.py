@@ -30,6 +30,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", action="store_true", help="fly the same seeded episode in the JAX env and report the RMS position difference")
     p.add_argument("--connect-timeout", type=float, default=30.0, help="wall seconds to wait for every vehicle's heartbeat")
     p.add_argument("--rewards", type=Path, default=None, help="reward registry (default: rewards/registry.yaml)")
+    p.add_argument("--tak", metavar="URL", default=None, help="also stream the vehicles' positions as Cursor-on-Target to this TAK server (tcp://HOST:PORT, udp://..., tls://...; docs/views.md)")
     return p
 
 
@@ -57,12 +58,13 @@ def main(argv: list[str] | None = None) -> dict:
     max_ticks = None if args.max_seconds is None else max(1, round(args.max_seconds / TICK_S))
     config = FlyConfig(endpoints=endpoints, seed=args.seed, episode=args.episode, max_ticks=max_ticks, connect_timeout_s=args.connect_timeout)
     origin = loaded.scenario.origin
+    tak = _tak_stream(args.tak, loaded.scenario.id, args.seed, args.episode, args.vehicles)  # before anything flies
     log_path = args.log or Path("runs") / "fly" / f"{loaded.scenario.id}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
     log = FlightLog(log_path)
     ok = False
     try:
         log.write("/event", {"text": "start", "scenario": str(loaded.path), "scenario_sha256": loaded.digest, "policy": policy.name, "policy_sha256": policy.digest, "seed": args.seed, "episode": args.episode})
-        result = fly(env, params, policy, GeoOrigin(origin.lat, origin.lon, origin.alt_m), config, log)
+        result = fly(env, params, policy, GeoOrigin(origin.lat, origin.lon, origin.alt_m), config, log, on_tick=tak)
         summary = {
             "scenario": loaded.scenario.id, "policy": policy.name, "seed": args.seed, "episode": args.episode, "vehicles": args.vehicles,
             "mission": {"success": result.trace.success, "steps": result.trace.steps, "seconds": result.trace.steps * TICK_S, "team_return": result.trace.team_return, "late_decisions": result.trace.late_decisions},
@@ -76,6 +78,8 @@ def main(argv: list[str] | None = None) -> dict:
         ok = True
     finally:
         log.close(keep=True)
+        if tak is not None:
+            tak.close()
         if not ok:
             print(f"flight log (incomplete flight): {log_path}", file=sys.stderr)
     if args.report:
@@ -88,6 +92,16 @@ def main(argv: list[str] | None = None) -> dict:
         line += f"; JAX episode: {'success' if r['success'] else 'no success'} after {r['steps'] * TICK_S:.1f} s, RMS position difference {r['rms_position_difference_m']:.2f} m"
     print(line)
     return summary
+
+
+def _tak_stream(url: str | None, scenario_id: str, seed: int, episode: int, vehicles: int):
+    """The live CoT observer for ``fly``'s tick loop, connected now (None without --tak)."""
+    if url is None:
+        return None
+    from .views.cot import CotStream, LiveTicks
+
+    tag = f"fly.{scenario_id}.s{seed}e{episode}.{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+    return LiveTicks(CotStream(url).open(), tag=tag, names=[f"blue-{i}" for i in range(vehicles)], team=["blue"] * vehicles)
 
 
 if __name__ == "__main__":

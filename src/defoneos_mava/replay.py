@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import exit_on_user_error
+from .errors import UserError, exit_on_user_error
 
 
 def parser() -> argparse.ArgumentParser:
@@ -18,6 +18,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--attempt", type=int, default=None, help="gate attempt, 1-based (default: the stage's last)")
     p.add_argument("--key", type=Path, default=None, help="the audit public key to pin (default: the key the log names)")
     p.add_argument("--alone", action="store_true", help="also re-simulate the episode by itself and report whether it matches")
+    p.add_argument("--tak", metavar="URL", default=None, help="instead, stream the episode's tracks as Cursor-on-Target to this TAK server (tcp://HOST:PORT, udp://..., tls://...; docs/views.md)")
+    p.add_argument("--tak-rate", type=float, default=1.0, help="with --tak: playback speed, times real time (default 1)")
     return p
 
 
@@ -28,6 +30,8 @@ def main(argv: list[str] | None = None) -> None:
     from .curriculum.replay import replay_episode
 
     key = load_public_key(args.key) if args.key else None
+    if args.tak:
+        sys.exit(_stream_to_tak(args, key))
     r = replay_episode(args.run_dir, args.episode, stage=args.stage, attempt=args.attempt, alone=args.alone, public_key=key)
     verdict = "MATCH" if r.matches else "MISMATCH"
     print(f"{verdict}: {r.stage} gate attempt {r.attempt} episode {r.episode}: recorded {r.recorded}, replayed {r.replayed} "
@@ -35,6 +39,25 @@ def main(argv: list[str] | None = None) -> None:
     if r.alone is not None:
         print(f"alone: {r.alone} ({'bit-identical' if r.alone == r.recorded else 'differs from the batched run in the last bits, see docs/audit.md'})")
     sys.exit(0 if r.matches else 1)
+
+
+def _stream_to_tak(args: argparse.Namespace, key) -> int:
+    """Connect first (an unreachable server fails before the replay's compile), then replay the
+    episode as a Track and stream it in (scaled) real time."""
+    from .curriculum.replay import replay_track
+    from .views.cot import CotStream, stream_track
+
+    if not args.tak_rate > 0:
+        raise UserError(f"must be positive, not {args.tak_rate:g}", field="--tak-rate")
+    stream = CotStream(args.tak).open()
+    try:
+        track = replay_track(args.run_dir, args.episode, stage=args.stage, attempt=args.attempt, public_key=key)
+        print(f"streaming {track.title} ({track.drones} drones, {track.t[-1] - track.t[0]:.1f} s at {args.tak_rate:g}x) to {args.tak}", flush=True)
+        sent = stream_track(track, stream, tag=f"{args.run_dir.resolve().name}.{track.title}", rate=args.tak_rate)
+    finally:
+        stream.close()
+    print(f"sent {sent} CoT events to {args.tak}")
+    return 0
 
 
 if __name__ == "__main__":

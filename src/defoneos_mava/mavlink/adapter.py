@@ -291,8 +291,10 @@ class Fleet:
         return all(all(k in link.latest for k in need) for link in self.links)
 
 
-def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOrigin, config: FlyConfig, log: FlightLog | None = None) -> FlightResult:
-    """Fly one seeded episode on the vehicles at ``config.endpoints``; always try to land."""
+def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOrigin, config: FlyConfig, log: FlightLog | None = None,
+        on_tick: Callable[[float, GeoOrigin, TelemetryDrones], None] | None = None) -> FlightResult:
+    """Fly one seeded episode on the vehicles at ``config.endpoints``; always try to land.
+    ``on_tick(vehicle seconds, origin, drones)`` sees every episode tick's telemetry (live views)."""
     if env.n_adversaries:
         raise UserError("this family has red drones, which the adapter cannot fly or sense over MAVLink", field="--scenario", fix="fly a cooperative family (hover, waypoint, formation, search, patrol)")
     if len(config.endpoints) != env.n_agents:
@@ -335,7 +337,7 @@ def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOr
         fleet.wait_until(steer_to_start, "reaching the episode's start points", config.phase_timeout_s)
         fleet.event("episode start", starts=starts)
 
-        trace = _episode(fleet, mirror, policy, env, config, log)
+        trace = _episode(fleet, mirror, policy, env, config, log, on_tick)
         fleet.event("episode end", success=trace.success, steps=trace.steps, team_return=trace.team_return)
         fleet.setpoints[:] = 0.0
         _land(fleet, config)
@@ -348,7 +350,8 @@ def fly(env: SwarmEnv, params: EnvParams, policy: Policy, scenario_origin: GeoOr
         fleet.close()
 
 
-def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config: FlyConfig, log: FlightLog | None) -> EpisodeTrace:
+def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config: FlyConfig, log: FlightLog | None,
+             on_tick: Callable[[float, GeoOrigin, TelemetryDrones], None] | None = None) -> EpisodeTrace:
     ticks = int(mirror.state.params.episode_ticks) if config.max_ticks is None else min(config.max_ticks, int(mirror.state.params.episode_ticks))
     state = mirror.state
     positions = [np.asarray(state.sim.pos[: env.n_agents])]
@@ -372,6 +375,8 @@ def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config
         # vehicle (after a stall on a busy host, rather than several decisions on one report).
         fleet.wait_until(lambda: fleet.vehicle_time() >= next_decision and all(a > b for a, b in zip(fleet.position_stamps(), used)), "the next telemetry tick", 10.0)
         drones = fleet.drones()
+        if on_tick is not None:
+            on_tick(fleet.vehicle_time(), fleet.origin, drones)
         state = mirror.advance(drones, shielded)
         positions.append(np.asarray(state.sim.pos[: env.n_agents]))
         if log:

@@ -1,0 +1,216 @@
+"""TAK Cursor-on-Target: a recorded Track streamed through pytak to a real CoT listener on
+loopback (a TCP server in the test), every event parsed with xml.etree and checked against the
+Track; the replay command streams a gate episode; the live observer of ``fly``; one clear error
+for an unreachable server or a bad address."""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from defoneos_mava.errors import UserError
+from defoneos_mava.views.cot import CotStream, LiveTicks, course_speed, stream_track, track_uids
+
+ISO_Z = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(\.\d+)?Z$")
+
+
+class CotListener:
+    """A CoT receiver on loopback: accepts TCP clients and keeps every byte with its arrival time."""
+
+    def __init__(self) -> None:
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.chunks: list[tuple[float, bytes]] = []
+        self.closed = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    @property
+    def url(self) -> str:
+        return f"tcp://127.0.0.1:{self.port}"
+
+    def _serve(self) -> None:
+        self.conn, _ = self.server.accept()
+        try:
+            while data := self.conn.recv(65536):
+                self.chunks.append((time.monotonic(), data))
+        except OSError:
+            pass
+        finally:
+            self.conn.close()
+            self.closed.set()
+
+    def drop(self) -> None:
+        """Hang up on the client, as a server that goes away does."""
+        self.conn.shutdown(socket.SHUT_RDWR)
+        self.server.close()
+
+    def events(self, timeout: float = 10.0) -> list[ET.Element]:
+        assert self.closed.wait(timeout), "the client never closed its connection"
+        self.server.close()
+        data = b"".join(c for _, c in self.chunks).decode("utf-8")
+        # A CoT stream is XML documents back to back; each ends with </event>.
+        docs = [d + "</event>" for d in data.split("</event>") if d.strip()]
+        return [ET.fromstring(re.sub(r"^\s*<\?xml[^>]*\?>", "", d)) for d in docs]
+
+
+def when(e: ET.Element, name: str) -> dt.datetime:
+    value = e.get(name)
+    assert ISO_Z.match(value), value
+    return dt.datetime.strptime(value, "%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+@pytest.fixture(scope="module")
+def track():
+    from defoneos_mava.scenario.build import build_env, load_scenario
+    from defoneos_mava.views import record_episode
+
+    loaded = load_scenario(ROOT / "scenarios" / "scn-006-heathrow-swarm.yaml")
+    env, params = build_env(loaded)
+    o = loaded.scenario.origin
+    return record_episode(env, params, lambda s, k: env.task.scripted_policy(s), jax.random.fold_in(jax.random.PRNGKey(0), 3),
+                          title="scn-006 episode 3", origin=(o.lat, o.lon, o.alt_m))
+
+
+def check_stream(track, events: list[ET.Element], tag: str) -> None:
+    """Every event against the Track: the announcement first, then the drones tick by tick."""
+    assert events[0].get("type") == "a-f-G-U-C" and events[0].get("uid").endswith(".streamer")
+    drones = events[1:]
+    uids = track_uids(track, tag)
+    assert len(set(uids)) == track.drones
+    index = {u: d for d, u in enumerate(uids)}
+    geo = track.geodetic()
+    flying = np.asarray(track.flying, bool)
+    # Expected per drone: every tick it flies, plus the tick it stops flying.
+    expected = flying.sum(0) + (flying[:-1] & ~flying[1:]).sum(0)
+    seen = {u: [] for u in uids}
+    last_time = None
+    for e in drones:
+        assert e.tag == "event" and e.get("version") == "2.0" and e.get("how") == "m-g"
+        d = index[e.get("uid")]
+        assert e.get("type") == {"blue": "a-f-A-M-F-Q", "red": "a-h-A-M-F-Q"}[track.team[d]]
+        t, start, stale = when(e, "time"), when(e, "start"), when(e, "stale")
+        assert start == t and stale > t
+        assert last_time is None or t >= last_time
+        last_time = t
+        seen[e.get("uid")].append(e)
+        assert e.find("detail/contact").get("callsign") == track.names[d]
+    for u, got in seen.items():
+        d = index[u]
+        assert len(got) == expected[d] > 0, (u, len(got), expected[d])
+        ticks = [i for i in range(track.ticks) if flying[i, d] or (i and flying[i - 1, d] and not flying[i, d])]
+        for i, e in zip(ticks, got):
+            p = e.find("point")
+            assert float(p.get("lat")) == pytest.approx(geo[i, d, 0], abs=1e-7)
+            assert float(p.get("lon")) == pytest.approx(geo[i, d, 1], abs=1e-7)
+            assert float(p.get("hae")) == pytest.approx(geo[i, d, 2], abs=0.01)
+            assert float(p.get("ce")) > 0 and float(p.get("le")) > 0
+            tr = e.find("detail/track")
+            course, speed = course_speed(track.vel[i, d])
+            assert float(tr.get("speed")) == pytest.approx(speed, abs=0.01)
+            if speed > 0.1:
+                assert abs((float(tr.get("course")) - course + 180) % 360 - 180) < 0.1
+    remarks = " | ".join(r.text for r in (e.find("detail/remarks") for e in drones) if r is not None)
+    for ev in track.events:
+        assert ev.text in remarks, ev
+
+
+def test_a_track_streams_to_a_cot_listener_in_scaled_real_time(track):
+    listener = CotListener()
+    rate = 40.0
+    stream = CotStream(listener.url).open()
+    started = time.monotonic()
+    sent = stream_track(track, stream, tag="test.scn-006-e3", rate=rate)
+    stream.close()
+    elapsed = time.monotonic() - started
+    events = listener.events()
+    assert sent == len(events) - 1 == stream.sent - 1
+    check_stream(track, events, "test.scn-006-e3")
+    duration = (track.t[-1] - track.t[0]) / rate
+    assert duration * 0.95 <= elapsed < duration + 5.0  # paced, not dumped
+    arrivals = [t for t, _ in listener.chunks]
+    assert arrivals[-1] - arrivals[0] >= duration * 0.8
+
+
+def test_unreachable_server_and_bad_addresses_fail_in_one_line(tmp_path):
+    free = socket.socket()
+    free.bind(("127.0.0.1", 0))
+    port = free.getsockname()[1]
+    free.close()  # nothing listens here now
+    with pytest.raises(UserError, match=rf"tcp://127.0.0.1:{port}: connection refused"):
+        CotStream(f"tcp://127.0.0.1:{port}").open()
+    for bad in ("127.0.0.1:8087", "http://x:1", "tcp://host", "tcp://h:99999"):
+        with pytest.raises(UserError, match="not a TAK server address"):
+            CotStream(bad)
+    # As a process: exit 2, one line, no traceback, before any replay work.
+    cmd = [sys.executable, "-m", "defoneos_mava.replay", str(tmp_path), "--episode", "0", "--tak", f"tcp://127.0.0.1:{port}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={"PYTHONPATH": str(ROOT / "src"), "JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
+    assert out.returncode == 2 and out.stderr.startswith("error: ") and "connection refused" in out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_the_replay_command_streams_a_gate_episode(tiny_run, capsys):
+    from defoneos_mava.curriculum.replay import replay_track
+    from defoneos_mava.replay import main
+
+    listener = CotListener()
+    with pytest.raises(SystemExit) as done:
+        main([str(tiny_run), "--episode", "2", "--tak", listener.url, "--tak-rate", "50"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    events = listener.events()
+    assert f"sent {len(events) - 1} CoT events" in out
+    track = replay_track(tiny_run, 2)
+    check_stream(track, events, f"{tiny_run.name}.{track.title}")
+
+
+def test_the_live_observer_sends_each_tick_and_survives_a_lost_server(capsys):
+    from defoneos_mava.mavlink.mirror import TelemetryDrones
+    from defoneos_mava.sim import geo
+    from defoneos_mava.sim.geo import GeoOrigin
+
+    listener = CotListener()
+    origin = GeoOrigin(51.47, -0.45, 30.0)
+    live = LiveTicks(CotStream(listener.url).open(), tag="fly.test", names=["blue-0", "blue-1"], team=["blue", "blue"])
+    positions = []
+    for k in range(5):
+        pos = np.array([[k * 1.0, 0.0, -10.0], [0.0, k * 2.0, -12.0]])
+        positions.append(pos)
+        z = np.zeros((2, 3))
+        live(0.05 * k, origin, TelemetryDrones(pos, np.array([[20.0, 0, 0], [0, 40.0, 0]]), np.tile([1.0, 0, 0, 0], (2, 1)), z, np.ones(2), np.ones(2)))
+    live.close()
+    events = listener.events()
+    assert len(events) == 1 + 5 * 2 and live.lost is None
+    for k in range(5):
+        for i in range(2):
+            e = events[1 + 2 * k + i]
+            lat, lon, alt = geo.ned_to_geodetic(*positions[k][i], origin.lat, origin.lon, origin.alt)
+            assert e.get("uid") == f"defoneos-mava.fly.test.blue-{i}" and e.get("type") == "a-f-A-M-F-Q"
+            p = e.find("point")
+            assert float(p.get("lat")) == pytest.approx(float(lat), abs=1e-7) and float(p.get("hae")) == pytest.approx(float(alt), abs=0.01)
+            assert float(e.find("detail/track").get("course")) == pytest.approx(0.0 if i == 0 else 90.0)
+    # A server that goes away mid-flight: one warning, the flight's loop is not interrupted.
+    gone = CotListener()
+    live = LiveTicks(CotStream(gone.url).open(), tag="fly.test", names=["blue-0"], team=["blue"])
+    time.sleep(0.2)
+    gone.drop()
+    deadline = time.monotonic() + 10
+    while live.lost is None and time.monotonic() < deadline:
+        live(0.0, origin, TelemetryDrones(np.zeros((1, 3)), np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)), np.ones(1), np.ones(1)))
+        time.sleep(0.05)
+    live.close()
+    err = capsys.readouterr().err
+    assert live.lost is not None and err.count("warning:") == 1 and "The flight goes on" in err
