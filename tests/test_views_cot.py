@@ -85,8 +85,9 @@ def track():
                           title="scn-006 episode 3", origin=(o.lat, o.lon, o.alt_m))
 
 
-def check_stream(track, events: list[ET.Element], tag: str) -> None:
-    """Every event against the Track: the announcement first, then the drones tick by tick."""
+def check_stream(track, events: list[ET.Element], tag: str, every: int = 1, remarks_attribute: bool = False) -> None:
+    """Every event against the Track: the announcement first, then the drones tick by tick
+    (every ``every``-th tick, the last, and each tick a drone stops flying on)."""
     assert events[0].get("type") == "a-f-G-U-C" and events[0].get("uid").endswith(".streamer")
     drones = events[1:]
     uids = track_uids(track, tag)
@@ -94,8 +95,12 @@ def check_stream(track, events: list[ET.Element], tag: str) -> None:
     index = {u: d for d, u in enumerate(uids)}
     geo = track.geodetic()
     flying = np.asarray(track.flying, bool)
-    # Expected per drone: every tick it flies, plus the tick it stops flying.
-    expected = flying.sum(0) + (flying[:-1] & ~flying[1:]).sum(0)
+    stops = np.zeros_like(flying)
+    stops[1:] = flying[:-1] & ~flying[1:]
+    last = track.ticks - 1
+    sent = [i for i in range(track.ticks) if i % every == 0 or i == last or stops[i].any()]
+    # Expected per drone: the sent ticks it flies on, or stops flying on.
+    ticks_of = {d: [i for i in sent if flying[i, d] or stops[i, d]] for d in range(track.drones)}
     seen = {u: [] for u in uids}
     last_time = None
     for e in drones:
@@ -110,9 +115,8 @@ def check_stream(track, events: list[ET.Element], tag: str) -> None:
         assert e.find("detail/contact").get("callsign") == track.names[d]
     for u, got in seen.items():
         d = index[u]
-        assert len(got) == expected[d] > 0, (u, len(got), expected[d])
-        ticks = [i for i in range(track.ticks) if flying[i, d] or (i and flying[i - 1, d] and not flying[i, d])]
-        for i, e in zip(ticks, got):
+        assert len(got) == len(ticks_of[d]) > 0, (u, len(got), len(ticks_of[d]))
+        for i, e in zip(ticks_of[d], got):
             p = e.find("point")
             assert float(p.get("lat")) == pytest.approx(geo[i, d, 0], abs=1e-7)
             assert float(p.get("lon")) == pytest.approx(geo[i, d, 1], abs=1e-7)
@@ -123,22 +127,26 @@ def check_stream(track, events: list[ET.Element], tag: str) -> None:
             assert float(tr.get("speed")) == pytest.approx(speed, abs=0.01)
             if speed > 0.1:
                 assert abs((float(tr.get("course")) - course + 180) % 360 - 180) < 0.1
-    remarks = " | ".join(r.text for r in (e.find("detail/remarks") for e in drones) if r is not None)
+    if remarks_attribute:  # FreeTAKServer 2.2.1 passes <remarks>text</remarks> on as <detail remarks="text">
+        remarks = " | ".join(e.find("detail").get("remarks") or "" for e in drones)
+    else:
+        remarks = " | ".join(r.text for r in (e.find("detail/remarks") for e in drones) if r is not None)
     for ev in track.events:
         assert ev.text in remarks, ev
 
 
-def test_a_track_streams_to_a_cot_listener_in_scaled_real_time(track):
+@pytest.mark.parametrize("every", [1, 7])
+def test_a_track_streams_to_a_cot_listener_in_scaled_real_time(track, every):
     listener = CotListener()
     rate = 40.0
     stream = CotStream(listener.url).open()
     started = time.monotonic()
-    sent = stream_track(track, stream, tag="test.scn-006-e3", rate=rate)
+    sent = stream_track(track, stream, tag="test.scn-006-e3", rate=rate, every=every)
     stream.close()
     elapsed = time.monotonic() - started
     events = listener.events()
     assert sent == len(events) - 1 == stream.sent - 1
-    check_stream(track, events, "test.scn-006-e3")
+    check_stream(track, events, "test.scn-006-e3", every)
     duration = (track.t[-1] - track.t[0]) / rate
     assert duration * 0.95 <= elapsed < duration + 5.0  # paced, not dumped
     arrivals = [t for t, _ in listener.chunks]
@@ -168,13 +176,13 @@ def test_the_replay_command_streams_a_gate_episode(tiny_run, capsys):
 
     listener = CotListener()
     with pytest.raises(SystemExit) as done:
-        main([str(tiny_run), "--episode", "2", "--tak", listener.url, "--tak-rate", "50"])
+        main([str(tiny_run), "--episode", "2", "--tak", listener.url, "--tak-rate", "50", "--tak-every", "3"])
     assert done.value.code == 0
     out = capsys.readouterr().out
     events = listener.events()
     assert f"sent {len(events) - 1} CoT events" in out
     track = replay_track(tiny_run, 2)
-    check_stream(track, events, f"{tiny_run.name}.{track.title}")
+    check_stream(track, events, f"{tiny_run.name}.{track.title}", every=3)
 
 
 def test_the_live_observer_sends_each_tick_and_survives_a_lost_server(capsys):
@@ -214,3 +222,79 @@ def test_the_live_observer_sends_each_tick_and_survives_a_lost_server(capsys):
     live.close()
     err = capsys.readouterr().err
     assert live.lost is not None and err.count("warning:") == 1 and "The flight goes on" in err
+
+
+# -- a real FreeTAKServer (slow: builds its venv on first use, starts in about 30 s) --------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tak_client(port: int, uid: str) -> socket.socket:
+    """A second TAK client, as ATAK would be: it announces itself, then receives the broadcast."""
+    now = dt.datetime.now(dt.timezone.utc)
+    iso = lambda t: t.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    sa = (f'<?xml version="1.0"?><event version="2.0" uid="{uid}" type="a-f-G-U-C" how="h-e" time="{iso(now)}" start="{iso(now)}" '
+          f'stale="{iso(now + dt.timedelta(minutes=5))}"><point lat="51.47" lon="-0.45" hae="0" ce="9999999" le="9999999"/>'
+          f'<detail><contact callsign="{uid}" endpoint="*:-1:stcp"/><__group name="Cyan" role="Team Member"/></detail></event>')
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    s.sendall(sa.encode())
+    return s
+
+
+@pytest.mark.slow
+def test_a_real_freetakserver_passes_our_cot_on_to_another_client(track, tmp_path):
+    import os
+    import signal
+
+    cot_port = _free_port()
+    # FTS reads each client 1 KiB per 100 ms main-loop turn by default (about 20 events/s);
+    # a 64 KiB read keeps up with a swarm.
+    env = {**os.environ, "FTS_COT_PORT": str(cot_port), "FTS_SSLCOT_PORT": str(_free_port()), "FTS_API_PORT": str(_free_port()),
+           "FTS_DATA_RECEPTION_BUFFER": "65536"}
+    log = open(tmp_path / "fts.log", "wb")
+    server = subprocess.Popen([str(ROOT / "scripts" / "freetakserver"), "run"], stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 900  # a first run builds FTS's venv
+        while True:
+            assert server.poll() is None, (tmp_path / "fts.log").read_text()[-3000:]
+            try:
+                socket.create_connection(("127.0.0.1", cot_port), timeout=1).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "FreeTAKServer did not open its CoT port"
+                time.sleep(1)
+        time.sleep(5)  # the routing workers start after the port opens
+        receiver = _tak_client(cot_port, "defoneos-mava-test-receiver")
+        time.sleep(2)
+        stream = CotStream(f"tcp://127.0.0.1:{cot_port}").open()
+        sent = stream_track(track, stream, tag="fts.scn-006-e3", rate=2.0, every=10)  # 2 Hz a drone, twice real time
+        stream.close()
+        receiver.settimeout(5)
+        data = b""
+        try:
+            while chunk := receiver.recv(1 << 16):
+                data += chunk
+        except TimeoutError:
+            pass
+        receiver.close()
+        events = [ET.fromstring(d + "</event>") for d in data.decode("utf-8").split("</event>") if d.strip()]
+        ours = [e for e in events if e.get("uid", "").startswith("defoneos-mava.fts.")]
+        drones = [e for e in ours if not e.get("uid").endswith(".streamer")]
+        # FTS rewrites each event (its own attribute order, extra marti/usericon detail) but keeps
+        # the values; every drone event we sent comes through to the other client. Its routing
+        # workers may pass events on out of order: put them back in time order (each drone's
+        # times are distinct) before checking them against the track.
+        assert len(drones) == sent, (len(drones), sent)
+        drones.sort(key=lambda e: e.get("time"))
+        check_stream(track, [ET.Element("event", type="a-f-G-U-C", uid="x.streamer")] + drones, "fts.scn-006-e3", every=10, remarks_attribute=True)
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+        log.close()

@@ -20,6 +20,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--alone", action="store_true", help="also re-simulate the episode by itself and report whether it matches")
     p.add_argument("--tak", metavar="URL", default=None, help="instead, stream the episode's tracks as Cursor-on-Target to this TAK server (tcp://HOST:PORT, udp://..., tls://...; docs/views.md)")
     p.add_argument("--tak-rate", type=float, default=1.0, help="with --tak: playback speed, times real time (default 1)")
+    p.add_argument("--tak-every", type=int, default=1, help="with --tak: send every K-th tick (ticks are 0.05 s; default 1, every tick); crashes and the last tick are always sent")
     return p
 
 
@@ -49,11 +50,13 @@ def _stream_to_tak(args: argparse.Namespace, key) -> int:
 
     if not args.tak_rate > 0:
         raise UserError(f"must be positive, not {args.tak_rate:g}", field="--tak-rate")
+    if args.tak_every < 1:
+        raise UserError(f"must be at least 1, not {args.tak_every}", field="--tak-every")
     stream = CotStream(args.tak).open()
     try:
         track = replay_track(args.run_dir, args.episode, stage=args.stage, attempt=args.attempt, public_key=key)
         print(f"streaming {track.title} ({track.drones} drones, {track.t[-1] - track.t[0]:.1f} s at {args.tak_rate:g}x) to {args.tak}", flush=True)
-        sent = stream_track(track, stream, tag=f"{args.run_dir.resolve().name}.{track.title}", rate=args.tak_rate)
+        sent = stream_track(track, stream, tag=f"{args.run_dir.resolve().name}.{track.title}", rate=args.tak_rate, every=args.tak_every)
     finally:
         stream.close()
     print(f"sent {sent} CoT events to {args.tak}")

@@ -117,10 +117,22 @@ def reported(track: Track) -> np.ndarray:
     return flying | stopped
 
 
-def tick_remarks(track: Track, tick: int) -> list[list[str]]:
-    """Per drone, the texts of the events that begin in (t[tick-1], t[tick]] (tick 0: at t[0]);
-    an episode-wide event (drone -1) goes to every drone."""
-    lo = track.t[tick - 1] if tick else -math.inf
+def sent_ticks(track: Track, every: int = 1) -> list[int]:
+    """The ticks a stream sends: every ``every``-th from the first, the last, and any tick on
+    which a drone stops flying (so a crash is never skipped over)."""
+    flying = np.asarray(track.flying, bool)
+    stops = np.zeros(track.ticks, bool)
+    stops[1:] = (flying[:-1] & ~flying[1:]).any(-1)
+    keep = (np.arange(track.ticks) % every == 0) | stops
+    keep[-1] = True
+    return [int(i) for i in np.nonzero(keep)[0]]
+
+
+def tick_remarks(track: Track, tick: int, since: int | None = None) -> list[list[str]]:
+    """Per drone, the texts of the events that begin in (t[since], t[tick]] (``since`` defaults
+    to the tick before; none: from the start); an episode-wide event (drone -1) goes to every drone."""
+    since = tick - 1 if since is None else since
+    lo = track.t[since] if since >= 0 else -math.inf
     hi = track.t[tick]
     out: list[list[str]] = [[] for _ in range(track.drones)]
     for e in track.events:
@@ -131,10 +143,11 @@ def tick_remarks(track: Track, tick: int) -> list[list[str]]:
 
 
 def tick_events(track: Track, tick: int, uids: Sequence[str], when: dt.datetime, geodetic: np.ndarray,
-                stale_s: float = DEFAULT_STALE_S) -> list[bytes]:
-    """The events of one tick, one per reported drone (``geodetic``: ``track.geodetic()``)."""
+                stale_s: float = DEFAULT_STALE_S, since: int | None = None) -> list[bytes]:
+    """The events of one tick, one per reported drone (``geodetic``: ``track.geodetic()``;
+    ``since``: the tick sent before this one, whose later events this one's remarks carry)."""
     sent = reported(track)[tick]
-    remarks = tick_remarks(track, tick)
+    remarks = tick_remarks(track, tick, since)
     return [
         drone_event(uid=uids[d], team=track.team[d], callsign=track.names[d], lat=float(geodetic[tick, d, 0]),
                     lon=float(geodetic[tick, d, 1]), hae=float(geodetic[tick, d, 2]), vel_ned=track.vel[tick, d],
@@ -143,11 +156,14 @@ def tick_events(track: Track, tick: int, uids: Sequence[str], when: dt.datetime,
     ]
 
 
-def schedule(track: Track, rate: float) -> Iterator[tuple[float, int]]:
-    """(wall seconds after the start, tick) for a replay at ``rate`` times real time."""
+def schedule(track: Track, rate: float, every: int = 1) -> Iterator[tuple[float, int, int]]:
+    """(wall seconds after the start, tick, the tick sent before it or -1) for a replay at
+    ``rate`` times real time sending ``sent_ticks(track, every)``."""
     t0 = float(track.t[0])
-    for i, t in enumerate(track.t):
-        yield (float(t) - t0) / rate, i
+    before = -1
+    for i in sent_ticks(track, every):
+        yield (float(track.t[i]) - t0) / rate, i, before
+        before = i
 
 
 # -- the transport -------------------------------------------------------------------------------
@@ -271,13 +287,17 @@ class CotStream:
 
     def send(self, events: Sequence[bytes]) -> None:
         """Queue events to be written in order; raises a ``UserError`` once the connection is lost."""
+        try:
+            if self._error is None and self._loop is not None and self._thread.is_alive():
+                for data in events:
+                    self._loop.call_soon_threadsafe(self._queue.put_nowait, data)
+                self.sent += len(events)
+                return
+        except RuntimeError:  # the loop closed under us: the connection ended; its error says why
+            self._thread.join(timeout=5.0)
         if self._error is not None:
             raise self._user_error(self._error)
-        if self._loop is None or not self._thread or not self._thread.is_alive():
-            raise UserError(f"the CoT stream to {self.url} is not open", field="--tak")
-        for data in events:
-            self._loop.call_soon_threadsafe(self._queue.put_nowait, data)
-        self.sent += len(events)
+        raise UserError(f"the CoT stream to {self.url} is not open", field="--tak")
 
     def close(self) -> None:
         """Write everything queued, then disconnect; raise if the connection was lost."""
@@ -312,24 +332,27 @@ class _Finisher:
 # -- replaying a Track ---------------------------------------------------------------------------
 
 
-def stream_track(track: Track, stream: CotStream, *, tag: str, rate: float = 1.0, stale_s: float = DEFAULT_STALE_S,
+def stream_track(track: Track, stream: CotStream, *, tag: str, rate: float = 1.0, every: int = 1, stale_s: float = DEFAULT_STALE_S,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
                  now: Callable[[], dt.datetime] = lambda: dt.datetime.now(dt.timezone.utc)) -> int:
-    """Send a whole Track at ``rate`` times real time (each tick when its time comes); return
-    the number of drone events sent. The streamer announces itself first."""
+    """Send a whole Track at ``rate`` times real time (each tick when its time comes; with
+    ``every`` > 1 only every that many ticks, see ``sent_ticks``); return the number of drone
+    events sent. The streamer announces itself first."""
     if not rate > 0:
         raise UserError(f"must be positive, not {rate:g}", field="--tak-rate")
+    if every < 1:
+        raise UserError(f"must be at least 1, not {every}", field="--tak-every")
     geodetic = track.geodetic()
     uids = track_uids(track, tag)
     lat0, lon0, _ = track.origin
     stream.send([streamer_event(f"defoneos-mava.{slug(tag)}.streamer", f"defoneos-mava {track.title}", lat0, lon0, now())])
     start = clock()
     count = 0
-    for offset, tick in schedule(track, rate):
+    for offset, tick, before in schedule(track, rate, every):
         wait = start + offset - clock()
         if wait > 0:
             sleep(wait)
-        events = tick_events(track, tick, uids, now(), geodetic, stale_s)
+        events = tick_events(track, tick, uids, now(), geodetic, stale_s, since=before)
         stream.send(events)
         count += len(events)
     return count
