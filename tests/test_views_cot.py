@@ -298,3 +298,60 @@ def test_a_real_freetakserver_passes_our_cot_on_to_another_client(track, tmp_pat
         except subprocess.TimeoutExpired:
             os.killpg(server.pid, signal.SIGKILL)
         log.close()
+
+
+def test_fly_with_an_unreachable_tak_server_stops_before_any_vehicle_is_contacted(tmp_path, capsys):
+    from defoneos_mava.fly import main
+
+    port = _free_port()
+    log = tmp_path / "flight.mcap"
+    with pytest.raises(SystemExit) as done:
+        main(["--policy", "scripted", "--scenario", str(ROOT / "scenarios" / "scn-001-raf-lossiemouth.yaml"), "--vehicles", "1",
+              "--endpoints", f"udpin:127.0.0.1:{_free_port()}", "--log", str(log), "--tak", f"tcp://127.0.0.1:{port}"])
+    err = capsys.readouterr().err
+    assert done.value.code == 2 and err.startswith("error: ") and f"tcp://127.0.0.1:{port}: connection refused" in err
+    assert len(err.strip().splitlines()) == 1 and not log.exists()
+
+
+@pytest.mark.slow
+def test_fly_streams_each_tick_of_a_live_flight(tmp_path):
+    """fly --tak on two endpoint vehicles (the adapter test's formation pair): one event per
+    vehicle per episode tick, at the positions the flight log recorded for that tick."""
+    from test_mavlink import FORMATION_EPISODE, FORMATION_PAIR, Running
+
+    from defoneos_mava import fly
+    from defoneos_mava.mavlink.flight_log import read_log
+
+    listener = CotListener()
+    w = Running(2, speed=2.0)
+    try:
+        endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
+        for c in w.clients:
+            c.close()
+        log = tmp_path / "flight.mcap"
+        summary = fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints,
+                            "--episode", str(FORMATION_EPISODE), "--log", str(log), "--connect-timeout", "90", "--tak", listener.url])
+    finally:
+        w.close()
+    events = listener.events()
+    steps = summary["mission"]["steps"]
+    assert events[0].get("type") == "a-f-G-U-C" and len(events) == 1 + 2 * steps
+    uids = {e.get("uid") for e in events[1:]}
+    assert len(uids) == 2 and all(u.endswith((".blue-0", ".blue-1")) for u in uids)
+    assert all(e.get("type") == "a-f-A-M-F-Q" and e.get("how") == "m-g" for e in events[1:])
+    times = [when(e, "time") for e in events[1:]]
+    assert times == sorted(times)
+    telemetry = [m for t, m in read_log(log) if t == "/telemetry"]
+    assert len(telemetry) == 2 * steps
+    # The flight's origin is the scenario's at the vehicles' home altitude (unknown here); the
+    # horizontal position hardly depends on it (centimetres at most over this flight).
+    from defoneos_mava.scenario.build import load_scenario
+    from defoneos_mava.sim import geo
+
+    o = load_scenario(FORMATION_PAIR).scenario.origin
+    for e, m in zip(events[1:], telemetry):
+        assert e.get("uid").endswith(f".blue-{m['vehicle']}")
+        n, east, d = (float(v) for v in m["pos"])
+        lat, lon, _ = geo.ned_to_geodetic(n, east, d, o.lat, o.lon, 0.0)
+        p = e.find("point")
+        assert float(p.get("lat")) == pytest.approx(float(lat), abs=3e-7) and float(p.get("lon")) == pytest.approx(float(lon), abs=3e-7)
