@@ -355,3 +355,23 @@ def test_fly_streams_each_tick_of_a_live_flight(tmp_path):
         lat, lon, _ = geo.ned_to_geodetic(n, east, d, o.lat, o.lon, 0.0)
         p = e.find("point")
         assert float(p.get("lat")) == pytest.approx(float(lat), abs=3e-7) and float(p.get("lon")) == pytest.approx(float(lon), abs=3e-7)
+
+
+def test_udp_sends_one_event_per_datagram(track):
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(5)
+    port = receiver.getsockname()[1]
+    stream = CotStream(f"udp://127.0.0.1:{port}").open()
+    first = [int(i) for i in np.nonzero(np.asarray(track.flying)[0])[0]]
+    sent = stream_track(track, stream, tag="udp", rate=1000.0, every=track.ticks)  # the first and the last tick
+    stream.close()
+    datagrams = []
+    try:
+        while len(datagrams) < sent + 1:
+            datagrams.append(receiver.recv(65536))
+    finally:
+        receiver.close()
+    events = [ET.fromstring(re.sub(rb"^\s*<\?xml[^>]*\?>", b"", d)) for d in datagrams]
+    assert events[0].get("type") == "a-f-G-U-C"
+    assert [e.get("uid") for e in events[1:1 + len(first)]] == [track_uids(track, "udp")[d] for d in first]

@@ -172,9 +172,16 @@ def schedule(track: Track, rate: float, every: int = 1) -> Iterator[tuple[float,
 def check_url(url: str) -> str:
     scheme, sep, rest = url.partition("://")
     host, _, port = rest.rpartition(":")
-    if not sep or scheme.lower() not in SCHEMES or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not sep or scheme.lower().replace("+wo", "") not in SCHEMES or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise UserError(f"{url!r} is not a TAK server address", field="--tak", fix=URL_FIX)
     return url
+
+
+def write_only(url: str) -> str:
+    """The URL with pytak's ``+wo`` modifier: we only send. For UDP it keeps pytak from also
+    binding a receiving socket on the server's port (taken, if the server runs on this host)."""
+    scheme, _, rest = url.partition("://")
+    return url if "+wo" in scheme.lower() else f"{scheme}+wo://{rest}"
 
 
 class _EndOfStream(Exception):
@@ -221,7 +228,7 @@ class CotStream:
         parser = configparser.ConfigParser(interpolation=None)
         parser.optionxform = str  # pytak's keys are upper case
         settings = {k: v for k, v in os.environ.items() if k.startswith("PYTAK_TLS_")}
-        settings.update(COT_URL=self.url, PYTAK_NO_HELLO="1", MAX_OUT_QUEUE=str(self.max_queue), TAK_PROTO="0")
+        settings.update(COT_URL=write_only(self.url), PYTAK_NO_HELLO="1", MAX_OUT_QUEUE=str(self.max_queue), TAK_PROTO="0")
         parser["defoneos-mava"] = settings
         return parser["defoneos-mava"]
 
