@@ -71,6 +71,8 @@ def audit_status(run_dir: Path) -> AuditStatus:
         log = verify_log(run_dir)
     except UserError as err:  # VerificationError included
         return AuditStatus(verified=False, error=str(err))
+    except Exception as err:  # noqa: BLE001 - the end of a finished run must not die writing its report
+        return AuditStatus(verified=False, error=f"the verifier stopped with {type(err).__name__}: {err}")
     return AuditStatus(
         verified=True, records=log.size, segments=len(log.segments), chain_head=log.last_hash.hex(),
         root=log.root.hex(), key_id=log.key_id, closed=log.closed, notes=log.notes,
