@@ -55,3 +55,36 @@ class Flight:
 @pytest.fixture(params=AIRFRAMES)
 def airframe(request) -> str:
     return request.param
+
+
+# -- tiny curriculum runs -------------------------------------------------------------------------
+
+# The smallest learner a stage can train with on CPU in seconds: the runner, audit, export and
+# report tests all train with it.
+TINY_LEARNER = "{num_worlds: 8, rollout_len: 10, updates_per_chunk: 2, epochs: 1, minibatches: 2, actor_hidden: [32, 32], critic_hidden: [32, 32]}"
+
+
+def tiny_hover_curriculum(path: Path, name: str = "t", stage: str = "s1", *, episodes: int, threshold: float,
+                          eval_episodes: int = 10, extra: dict[str, object] | None = None) -> Path:
+    """Write a one-stage hover-v0 curriculum with the tiny learner and 100-tick episodes;
+    ``extra`` adds stage keys (``{"bft_council": "required"}``)."""
+    keys = {"episodes": episodes, "extra_episodes": 0, "success_threshold": threshold, "eval_episodes": eval_episodes, **(extra or {})}
+    lines = [f"name: {name}", "stages:", f"  - id: {stage}", "    env: hover-v0"]
+    lines += [f"    {k}: {v}" for k, v in keys.items()]
+    lines += ["    overrides:", f"      learner: {TINY_LEARNER}", "      env: {episode_ticks: 100}", ""]
+    path.write_text("\n".join(lines))
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory) -> Path:
+    """One real run folder of the tiny curriculum (stage s1_hover, gate failed by design at
+    threshold 1.0: the runner still writes results, reports, the audit log and the gate's
+    replay records), shared by every module that only reads it."""
+    from defoneos_mava.curriculum.runner import RunOptions, StageFailed, run
+
+    tmp = tmp_path_factory.mktemp("tiny-run")
+    cur = tiny_hover_curriculum(tmp / "tiny.yaml", "tiny-run", "s1_hover", episodes=8, threshold=1.0)
+    with pytest.raises(StageFailed):
+        run(RunOptions(curriculum=cur, output=tmp / "run", progress=False))
+    return tmp / "run"
