@@ -11,7 +11,9 @@ ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One persistent XLA compilation cache for the session and the training subprocesses it starts:
 # most of a tiny CPU training run is compiling the env step, and every run compiles the same one.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".pytest_cache" / "jax"))
+# Under pytest-xdist (CI runs -n 2) each worker keeps its own: two processes writing one cache
+# entry at once could hand the other a half-written file.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".pytest_cache" / ("jax-" + os.environ.get("PYTEST_XDIST_WORKER", "main"))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -19,7 +19,7 @@ from defoneos_mava.errors import UserError
 from defoneos_mava.struct import replace
 
 ROOT = Path(__file__).resolve().parents[1]
-EPISODES = 200
+EPISODES = 50  # seeded: the same 50 episodes every run (the scenario benchmarks fly 100 a family)
 
 
 @pytest.mark.parametrize("env_id", sorted(REGISTRY))
@@ -160,14 +160,15 @@ import hashlib, sys
 import jax, jax.numpy as jnp, numpy as np
 from defoneos_mava.envs.registry import make
 env, params = make(sys.argv[1])
-state = env.reset(jax.random.PRNGKey(int(sys.argv[2])), params)
 step = jax.jit(env.step)
-digest = hashlib.sha256()
-for t in range(30):
-    state = step(state, jnp.full((env.n_agents, 4), 0.2) * jnp.sin(t / 5.0))
-    for leaf in jax.tree_util.tree_leaves(state):
-        digest.update(np.asarray(leaf).tobytes())
-print(digest.hexdigest())
+for seed in sys.argv[2:]:
+    state = env.reset(jax.random.PRNGKey(int(seed)), params)
+    digest = hashlib.sha256()
+    for t in range(30):
+        state = step(state, jnp.full((env.n_agents, 4), 0.2) * jnp.sin(t / 5.0))
+        for leaf in jax.tree_util.tree_leaves(state):
+            digest.update(np.asarray(leaf).tobytes())
+    print(digest.hexdigest())
 """
 
 
@@ -176,13 +177,15 @@ def test_reset_and_step_bit_identical_in_two_fresh_processes():
     import subprocess
     import sys
 
-    def run(env_id: str, seed: int) -> str:
-        out = subprocess.run([sys.executable, "-c", ENV_SCRIPT, env_id, str(seed)], capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=300)
+    def run(env_id: str, *seeds: int) -> list[str]:
+        """One digest per seed, from a fresh process."""
+        out = subprocess.run([sys.executable, "-c", ENV_SCRIPT, env_id, *map(str, seeds)], capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=300)
         assert out.returncode == 0, out.stderr
-        return out.stdout.strip().splitlines()[-1]
+        return out.stdout.strip().splitlines()[-len(seeds):]
 
-    assert run("formation-v0", 5) == run("formation-v0", 5)
-    assert run("formation-v0", 5) != run("formation-v0", 6)
+    first, other_seed = run("formation-v0", 5, 6)
+    (again,) = run("formation-v0", 5)
+    assert first == again and first != other_seed
 
 
 def test_reward_docs_are_generated_from_the_registry_and_the_signals():

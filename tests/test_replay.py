@@ -121,3 +121,26 @@ def test_replay_cli_writes_the_episode_as_czml_and_a_viewer_folder(two_stage_run
     if viewer:
         assert (viewer / CZML_NAME).read_text() == out.read_text() and (viewer / "Cesium" / "Cesium.js").is_file()
         assert f"viewer: {viewer}" in printed and "index.html?czml=episode.czml" in printed
+
+
+COUNTER_DRONE_STAGES = [  # curricula/counter-drone-v1.yaml's seven stage envs
+    ("s1_hover", "hover-v0"), ("s2_waypoint", "waypoint-v0"), ("s3_formation", "formation-v0"), ("s4_search", "search-v0"),
+    ("s5_payload", "payload-v0"), ("s6_selfplay", "selfplay-v0"), ("s7_bvr", "bvr-v0"),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage_id, env_id", COUNTER_DRONE_STAGES)
+def test_a_random_gate_episode_of_every_curriculum_stage_replays(tmp_path, stage_id, env_id):
+    """Every family the curriculum trains (self-play's opponent pool and bvr's identification
+    included): a tiny run of that stage alone, then random gate episodes replayed to their
+    recorded digests."""
+    cur = _curriculum(tmp_path, [(stage_id, env_id)])
+    with pytest.raises(StageFailed):  # threshold 1.0 on a tiny budget: the gate fails, its record stays
+        run(RunOptions(curriculum=cur, output=tmp_path / "run", progress=False))
+    records = gate_records(tmp_path / "run")
+    assert records and records[-1]["stage"] == stage_id
+    rng = random.Random(stage_id)
+    for episode in rng.sample(range(12), 2):
+        result = replay_episode(tmp_path / "run", episode)
+        assert result.matches, result

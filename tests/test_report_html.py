@@ -68,6 +68,7 @@ def test_the_page_has_the_table_the_plots_and_a_verified_audit_log(run_dir):
     assert "s1_hover" in text and "hover-v0" in text and "not passed" in text
     assert f"{results[0]['episodes']:,}" in text and str(results[0]["audit_records"]) in text
     assert "verified" in text and "verification failed" not in text
+    assert log.closed and "still writing" not in text  # the runner closes the log before the report
     assert log.key_id in text and log.root.hex() in text and log.last_hash.hex() in text and f"{log.size:,} in" in text
     assert "no release review yet" in text
     assert page.external == [] and "script" not in page.tags

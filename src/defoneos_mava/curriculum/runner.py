@@ -162,19 +162,28 @@ def run(options: RunOptions) -> list[dict]:
                 ckpt.atomic_write_bytes(out / "results.json", json.dumps({"run": run_info, "results": ctx.results}, indent=2).encode())
             if not result["passed"]:
                 if writer:
-                    write_report(out, run_info, ctx.results)
+                    _close_log_and_report(ctx)
                 raise StageFailed(
                     f"stage {result['id']} did not pass its gate after {result['episodes']:,} episodes (budget plus extra budget): "
                     f"{result['gate_summary']}. The run stops here; report: {out / 'report.md'}"
                 )
             _save_between_stages(ctx, index + 1)
         if writer:
-            write_report(out, run_info, ctx.results)
+            _close_log_and_report(ctx)
         return ctx.results
     finally:
         if ctx.audit is not None:
             ctx.audit.close()
         ctx.log.close()
+
+
+def _close_log_and_report(ctx: RunContext) -> None:
+    """The run's last words: close the audit log (its final signed checkpoint), then write the
+    report, whose audit section verifies the closed log."""
+    if ctx.audit is not None:
+        ctx.audit.close()
+        ctx.audit = None
+    write_report(ctx.options.output, ctx.run, ctx.results)
 
 
 def _open_run_folder(options: RunOptions, run_info: dict) -> dict | None:
