@@ -11,9 +11,10 @@ ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One persistent XLA compilation cache for the session and the training subprocesses it starts:
 # most of a tiny CPU training run is compiling the env step, and every run compiles the same one.
-# Under pytest-xdist (CI runs -n 2) each worker keeps its own: two processes writing one cache
-# entry at once could hand the other a half-written file.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".pytest_cache" / ("jax-" + os.environ.get("PYTEST_XDIST_WORKER", "main"))))
+# The pytest-xdist workers (CI runs -n 2) share it: with a size limit set, JAX takes a file lock
+# (filelock) around every read and write, so no worker sees another's half-written entry.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".pytest_cache" / "jax"))
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 * 2**30))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

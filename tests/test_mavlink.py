@@ -545,3 +545,55 @@ def test_onnx_policy_reads_obs_and_agent_index_and_gives_m_per_s(tmp_path):
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
     with pytest.raises(UserError, match="not a readable ONNX model"):
         load_policy(str(tmp_path / "junk.onnx"), env)
+
+
+def _climber():
+    """A policy that breaks the NOTAM ceiling: every drone climbs at 8 m/s."""
+    from defoneos_mava.mavlink.adapter import Policy
+
+    climb = np.array([[0.0, 0.0, -8.0, 0.0]])
+    return Policy("climb at 8 m/s", "", lambda s: np.where(np.asarray(s.obs.action_mask)[:, None], climb, 0.0))
+
+
+@pytest.mark.slow
+def test_adapter_flies_the_envs_shield_against_a_policy_that_climbs_through_the_ceiling(tmp_path):
+    """The same violating policy on two endpoint vehicles, with the scenario's shield on and
+    off: on, the filtered setpoints it sends keep both vehicles under the ceiling, as the JAX
+    episode with the same filter does; off, both climb through it (over MAVLink and in JAX)."""
+    import yaml
+
+    from defoneos_mava.mavlink.adapter import FlyConfig, fly, reference_episode
+    from defoneos_mava.mavlink.flight_log import FlightLog, read_log
+    from defoneos_mava.mavlink.link import parse_endpoint
+    from defoneos_mava.scenario.build import build_env, load_scenario
+    from defoneos_mava.sim.geo import GeoOrigin
+
+    ceiling, ticks = 30.0, 100
+    policy = _climber()
+    peaks = {}
+    for shield_on in (True, False):
+        doc = yaml.safe_load(FORMATION_PAIR.read_text())
+        doc["environment"] = {"notam_ceiling_m": ceiling}
+        doc["safety"] = {**doc["safety"], "enabled": shield_on}
+        path = tmp_path / f"ceiling-{shield_on}.yaml"
+        path.write_text(yaml.safe_dump(doc, sort_keys=False))
+        loaded = load_scenario(path)
+        env, params = build_env(loaded)
+        o = loaded.scenario.origin
+        w = _bare_pair()
+        endpoints = [parse_endpoint(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}") for i in range(2)]
+        log = tmp_path / f"flight-{shield_on}.mcap"
+        flight_log = FlightLog(log)
+        try:
+            result = fly(env, params, policy, GeoOrigin(o.lat, o.lon, o.alt_m), FlyConfig(endpoints=endpoints, max_ticks=ticks, connect_timeout_s=60), flight_log)
+        finally:
+            flight_log.close(keep=True)
+            w.close()
+        ref = reference_episode(env, params, policy, 0, 0, ticks)
+        peaks[shield_on] = (float((-result.trace.positions[..., 2]).max()), float((-ref.positions[..., 2]).max()))  # highest altitude
+        sent = np.array([body["action"] for topic, body in read_log(log) if topic == "/decision"])
+        if shield_on:
+            assert sent[:, :, 2].max() > -8.0  # the climb was cut back before it reached PX4
+    (flown_on, jax_on), (flown_off, jax_off) = peaks[True], peaks[False]
+    assert flown_on < ceiling and jax_on < ceiling, peaks
+    assert flown_off > ceiling and jax_off > ceiling, peaks

@@ -48,7 +48,7 @@ def test_safe_setpoint_passes_unchanged_exactly():
     for _ in range(20):
         # Slow setpoints far from every boundary: inside every bound.
         sp = jnp.asarray(rng.uniform(-1.0, 1.0, (3, 4)) * [2.0, 2.0, 1.0, 1.5], jnp.float32)
-        out = sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, jnp.ones(3, bool), sp)
+        out = sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, jnp.zeros_like(pos), jnp.ones(3, bool), sp)
         assert np.array_equal(np.asarray(out.setpoint), np.asarray(sp))
         assert not np.any(out.intervened) and not np.any(out.fallback) and np.all(np.asarray(out.correction) == 0)
 
@@ -56,7 +56,7 @@ def test_safe_setpoint_passes_unchanged_exactly():
 def test_shield_off_passes_everything_and_the_switch_does_not_recompile():
     pos = jnp.asarray([[39.5, 0.0, -29.5], [39.5, 1.0, -29.5]], jnp.float32)  # at the fence, the ceiling, each other
     sp = jnp.asarray([[15.0, 0.0, -10.0, 0.3], [15.0, -15.0, -10.0, 0.0]], jnp.float32)
-    f = jax.jit(lambda p: sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, jnp.ones(2, bool), sp))
+    f = jax.jit(lambda p: sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, jnp.zeros_like(pos), jnp.ones(2, bool), sp))
     off, on = f(sh.default_shield(False)), f(sh.default_shield(True))
     assert np.array_equal(np.asarray(off.setpoint), np.asarray(sp)) and not np.any(off.intervened)
     assert np.all(on.intervened) and np.all(np.asarray(on.correction) > 1.0)
@@ -64,11 +64,28 @@ def test_shield_off_passes_everything_and_the_switch_does_not_recompile():
     assert f._cache_size() == 1
 
 
+def test_a_drone_already_closing_faster_than_the_curve_is_commanded_below_it():
+    """Two teammates 7 m apart: the curve allows each a closing command b; if they already close
+    on each other faster than that (the lagging velocity), the command drops below b by the
+    excess, and a drone inside the curve sees the plain bound."""
+    p = sh.default_shield(True)
+    pos = jnp.asarray([[0.0, 0.0, -10.0], [7.0, 0.0, -10.0]], jnp.float32)
+    b = float(sh.braking_speed(0.5 * (7.0 - float(p.min_separation) - float(p.margin)), p))
+    sp = jnp.asarray([[b, 0.0, 0.0, 0.0], [-b, 0.0, 0.0, 0.0]], jnp.float32)
+    calm = sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, jnp.zeros_like(pos), jnp.ones(2, bool), sp * 0.999)
+    assert not np.any(calm.intervened)  # at the curve, not over it
+    closing = b + 2.0  # each drone's half of the pair's closing speed
+    vel = jnp.asarray([[closing, 0.0, 0.0], [-closing, 0.0, 0.0]], jnp.float32)
+    fast = sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, vel, jnp.ones(2, bool), sp)
+    assert np.all(fast.intervened)
+    np.testing.assert_allclose(np.asarray(fast.setpoint[:, 0]), [b - sh.VELOCITY_FEEDBACK * 2.0, -(b - sh.VELOCITY_FEEDBACK * 2.0)], atol=1e-3)
+
+
 def test_infeasible_constraints_fail_closed_to_a_braking_hover():
     # Squeezed between two teammates 1 m away on either side: every way out is closed.
     pos = jnp.asarray([[0.0, 0.0, -10.0], [0.0, 1.0, -10.0], [0.0, -1.0, -10.0], [1.0, 0.0, -10.0], [-1.0, 0.0, -10.0], [0.0, 0.0, -11.0], [0.0, 0.0, -9.0]], jnp.float32)
     sp = jnp.tile(jnp.asarray([[5.0, 0.0, 0.0, 0.0]]), (7, 1))
-    out = sh.filter_setpoints(sh.default_shield(True), common.open_airspace(), jnp.zeros((0, 3)), pos, jnp.ones(7, bool), sp)
+    out = sh.filter_setpoints(sh.default_shield(True), common.open_airspace(), jnp.zeros((0, 3)), pos, jnp.zeros_like(pos), jnp.ones(7, bool), sp)
     assert bool(out.fallback[0]) and np.array_equal(np.asarray(out.setpoint[0, :3]), np.zeros(3))
 
 
@@ -247,9 +264,9 @@ _PARAMS3 = _ENV3.default_params(airspace=SAFE_AIR, shield=sh.default_shield(True
 def _in_safe_set(pos: np.ndarray, vel: np.ndarray, p: sh.ShieldParams, slack: float = 0.0) -> bool:
     """Every boundary's room (less the margin, plus ``slack``) covers the braking distance of
     the drone's current closing speed towards it (teammates: half the room each)."""
-    pos_j, flying = jnp.asarray(pos, jnp.float32), jnp.ones(len(pos), bool)
+    pos_j, vel_j, flying = jnp.asarray(pos, jnp.float32), jnp.asarray(vel, jnp.float32), jnp.ones(len(pos), bool)
     for i in range(len(pos)):
-        c = sh.drone_constraints(jnp.int32(i), pos_j[i], pos_j, flying, SAFE_AIR, jnp.zeros((0, 3)), p)
+        c = sh.drone_constraints(jnp.int32(i), pos_j[i], vel_j[i], pos_j, vel_j, flying, SAFE_AIR, jnp.zeros((0, 3)), p)
         used = np.asarray(c.room) < sh.INACTIVE / 2
         room = np.asarray(c.room)[used] - float(p.margin) + slack
         is_team = (np.arange(len(used)) >= len(used) - len(pos))[used]  # separation comes last

@@ -434,7 +434,7 @@ class SwarmEnv:
         n = self.n_agents
         flying = (self._fly_mask(state.params) & ~state.sim.crashed)[:n]
         return safety.filter_setpoints(
-            state.params.shield, state.params.airspace, self.keep_out(state.params, state.task), state.sim.pos[:n], flying, setpoints
+            state.params.shield, state.params.airspace, self.keep_out(state.params, state.task), state.sim.pos[:n], state.sim.vel[:n], flying, setpoints
         )
 
     def keep_out(self, params: EnvParams, task: Any) -> jax.Array:

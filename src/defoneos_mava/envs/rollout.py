@@ -52,4 +52,7 @@ def run_episodes(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Arra
     """Final states of ``episodes`` seeded episodes; episode i uses ``fold_in(key, i)``."""
     ticks = int(params.episode_ticks)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(episodes))
-    return jax.jit(jax.vmap(lambda k: run_episode(env, params, policy, k, ticks)))(keys)
+    # params goes in as an argument, not a constant: runs that differ only in parameter values
+    # (a stage's, a test's variant) compile one program (and the persistent cache keeps it).
+    batch = jax.jit(lambda p, ks: jax.vmap(lambda k: run_episode(env, p, policy, k, ticks))(ks))
+    return batch(params, keys)

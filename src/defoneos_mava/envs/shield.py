@@ -10,6 +10,9 @@ a velocity-level control-barrier filter (docs/safety.md has the math):
   the drone can still brake from before it, ``braking_speed(room)``, where the braking curve
   accounts for the velocity loop's lag (``response_s``) and a deceleration it can surely make
   (``max_decel``); inside the margin the bound turns negative, so the filter demands recovery;
+  where the drone's actual closing speed (towards a teammate: half the pair's) is already over
+  the bound, the bound is lowered by the excess (``VELOCITY_FEEDBACK``), which brings the
+  lagging velocity back under the curve;
 * the filtered setpoint is the closest one (Euclidean, m/s) to the policy's that meets every
   half-space and PX4's offboard bounds, found by a fixed number of Dykstra sweeps;
 * a setpoint that already meets every constraint passes unchanged, bit for bit;
@@ -37,6 +40,12 @@ from .signals import Airspace, inside_polygon
 SWEEPS = 20
 FEASIBLE_TOL = 0.2  # m/s: a residual above this after the sweeps counts as infeasible
 INACTIVE = 1e6  # bound of a constraint that does not apply (never binds)
+# The braking curve bounds the closing speed the drone is *commanded*; its actual velocity lags
+# the command. Where the actual closing speed already exceeds the bound (the geometry turned, a
+# teammate closed, a gust), the command is pulled below the bound by this many times the excess,
+# so the lagging velocity comes back under the curve instead of creeping up to it. Never looser
+# than the plain bound: a drone inside the curve sees no change.
+VELOCITY_FEEDBACK = 1.0
 FALLBACKS = ("hover", "best_effort")
 
 
@@ -83,6 +92,7 @@ class Constraints:
     normal: jax.Array  # (K, 3) unit, pointing towards the unsafe side
     bound: jax.Array  # (K,) m/s, INACTIVE where the constraint does not apply
     room: jax.Array  # (K,) m to the boundary (negative: over it), for the cost signals
+    closing: jax.Array  # (K,) m/s the drone's actual velocity closes on it now (teammates: half the pair's)
 
 
 def braking_speed(room: jax.Array, p: ShieldParams) -> jax.Array:
@@ -103,13 +113,14 @@ def _unit(v: jax.Array, fallback: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.where(safe, v / jnp.where(safe, length, 1.0), fallback), length[..., 0]
 
 
-def ceiling_constraint(pos: jax.Array, ceiling_m: jax.Array, p: ShieldParams) -> Constraints:
+def ceiling_constraint(pos: jax.Array, vel: jax.Array, ceiling_m: jax.Array, p: ShieldParams) -> Constraints:
     """Climbing (NED -z) towards the NOTAM ceiling."""
     room = ceiling_m + pos[2]  # ceiling minus altitude; altitude is -z
-    return Constraints(normal=jnp.array([[0.0, 0.0, -1.0]]), bound=braking_speed(room - p.margin, p)[None], room=room[None])
+    normal = jnp.array([[0.0, 0.0, -1.0]])
+    return Constraints(normal=normal, bound=braking_speed(room - p.margin, p)[None], room=room[None], closing=normal @ vel)
 
 
-def geofence_constraints(pos: jax.Array, airspace: Airspace, p: ShieldParams) -> Constraints:
+def geofence_constraints(pos: jax.Array, vel: jax.Array, airspace: Airspace, p: ShieldParams) -> Constraints:
     """One half-space per valid edge: towards the edge's closest point, no faster than the
     braking speed for the distance to it. The distance to the fence is the least over edges, so
     bounding each edge's approach bounds the fence's, convex polygon or not. A drone outside the
@@ -129,20 +140,20 @@ def geofence_constraints(pos: jax.Array, airspace: Airspace, p: ShieldParams) ->
     room = jnp.where(inside, dist, -dist)
     applies = valid & (count >= 3) & (inside | (idx == nearest))
     bound = jnp.where(applies, braking_speed(room - p.margin, p), INACTIVE)
-    return Constraints(normal=normal, bound=bound, room=jnp.where(applies, room, INACTIVE))
+    return Constraints(normal=normal, bound=bound, room=jnp.where(applies, room, INACTIVE), closing=normal @ vel)
 
 
-def circle_constraints(pos: jax.Array, circles: jax.Array, p: ShieldParams) -> Constraints:
+def circle_constraints(pos: jax.Array, vel: jax.Array, circles: jax.Array, p: ShieldParams) -> Constraints:
     """Keep-out circles (Z, 3: centre N, E, radius; radius 0 = unused), unbounded in height."""
     to_centre = jnp.concatenate([circles[:, :2] - pos[None, :2], jnp.zeros((circles.shape[0], 1))], -1)
     normal, dist = _unit(to_centre, jnp.array([1.0, 0.0, 0.0]))
     room = dist - circles[:, 2]
     used = circles[:, 2] > 0.0
     bound = jnp.where(used, braking_speed(room - p.margin, p), INACTIVE)
-    return Constraints(normal=normal, bound=bound, room=jnp.where(used, room, INACTIVE))
+    return Constraints(normal=normal, bound=bound, room=jnp.where(used, room, INACTIVE), closing=normal @ vel)
 
 
-def separation_constraints(index: jax.Array, pos: jax.Array, team_pos: jax.Array, team_flying: jax.Array, p: ShieldParams) -> Constraints:
+def separation_constraints(index: jax.Array, pos: jax.Array, vel: jax.Array, team_pos: jax.Array, team_vel: jax.Array, team_flying: jax.Array, p: ShieldParams) -> Constraints:
     """Towards each flying teammate: each drone of a pair takes half the room, so the pair's
     closing speed is bounded by both filters together without either knowing the other's next
     command (the decentralised split of Wang, Ames and Egerstedt 2017). Coincident drones part
@@ -154,7 +165,8 @@ def separation_constraints(index: jax.Array, pos: jax.Array, team_pos: jax.Array
     room = dist - p.min_separation
     applies = team_flying & (others != index)
     bound = jnp.where(applies, braking_speed(0.5 * (room - p.margin), p), INACTIVE)
-    return Constraints(normal=normal, bound=bound, room=jnp.where(applies, room, INACTIVE))
+    closing = 0.5 * jnp.sum(normal * (vel[None] - team_vel), -1)  # this drone's half of the pair's
+    return Constraints(normal=normal, bound=bound, room=jnp.where(applies, room, INACTIVE), closing=closing)
 
 
 def project(u_ref: jax.Array, normal: jax.Array, bound: jax.Array, box: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -189,44 +201,52 @@ def project(u_ref: jax.Array, normal: jax.Array, bound: jax.Array, box: jax.Arra
     return x, residual
 
 
-def drone_constraints(index: jax.Array, pos: jax.Array, team_pos: jax.Array, team_flying: jax.Array, airspace: Airspace, keep_out: jax.Array, p: ShieldParams) -> Constraints:
+def drone_constraints(index: jax.Array, pos: jax.Array, vel: jax.Array, team_pos: jax.Array, team_vel: jax.Array, team_flying: jax.Array, airspace: Airspace, keep_out: jax.Array, p: ShieldParams) -> Constraints:
     """Every constraint on drone ``index``: ceiling, geofence edges, keep-out circles (no-fly
     zones, then the task's civilian zones when ``civilian_keep_out``), teammates."""
     civilian = jnp.where(p.civilian_keep_out, keep_out, keep_out * jnp.array([1.0, 1.0, 0.0]))
     parts = [
-        ceiling_constraint(pos, airspace.ceiling_m, p),
-        geofence_constraints(pos, airspace, p),
-        circle_constraints(pos, jnp.concatenate([airspace.no_fly, civilian]), p),
-        separation_constraints(index, pos, team_pos, team_flying, p),
+        ceiling_constraint(pos, vel, airspace.ceiling_m, p),
+        geofence_constraints(pos, vel, airspace, p),
+        circle_constraints(pos, vel, jnp.concatenate([airspace.no_fly, civilian]), p),
+        separation_constraints(index, pos, vel, team_pos, team_vel, team_flying, p),
     ]
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
-def filter_setpoints(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, pos: jax.Array, flying: jax.Array, setpoint: jax.Array) -> ShieldResult:
-    """The shield for one world's team: ``pos`` (N, 3) NED m of the drones (the state the
-    controller acts on), ``flying`` (N,) which of them fly, ``setpoint`` (N, 4) the requested
+def velocity_corrected(c: Constraints) -> jax.Array:
+    """The bounds lowered by ``VELOCITY_FEEDBACK`` times the excess of the actual closing speed
+    over each (unchanged where the drone is inside the curve, and for inactive constraints)."""
+    excess = jnp.maximum(c.closing - c.bound, 0.0)
+    return jnp.where(c.bound < INACTIVE / 2, c.bound - VELOCITY_FEEDBACK * excess, c.bound)
+
+
+def filter_setpoints(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, pos: jax.Array, vel: jax.Array, flying: jax.Array, setpoint: jax.Array) -> ShieldResult:
+    """The shield for one world's team: ``pos`` (N, 3) NED m and ``vel`` (N, 3) NED m/s of the
+    drones (the state the controller acts on), ``flying`` (N,) which of them fly, ``setpoint`` (N, 4) the requested
     (vx, vy, vz, yaw rate) in NED m/s and rad/s, ``keep_out`` (Z, 3) the task's civilian zones
     (centre N, E, radius m; radius 0 unused; (0, 3) when none). Non-flying drones pass through.
     With ``p.enabled`` off the setpoints pass unchanged (computed anyway: no recompile)."""
     box = jnp.asarray(VELOCITY_BOUNDS[:3], jnp.float32)
     keep_out = jnp.asarray(keep_out, jnp.float32).reshape(-1, 3)
 
-    def one(index, own, u_ref):
-        c = drone_constraints(index, own, pos, flying, airspace, keep_out, p)
-        passes = jnp.all(c.normal @ u_ref <= c.bound) & jnp.all(jnp.abs(u_ref) <= box)
-        x, residual = project(u_ref, c.normal, c.bound, box)
+    def one(index, own, own_vel, u_ref):
+        c = drone_constraints(index, own, own_vel, pos, vel, flying, airspace, keep_out, p)
+        bound = velocity_corrected(c)
+        passes = jnp.all(c.normal @ u_ref <= bound) & jnp.all(jnp.abs(u_ref) <= box)
+        x, residual = project(u_ref, c.normal, bound, box)
         infeasible = residual > FEASIBLE_TOL
         safe = jnp.where(infeasible & p.fallback_hover, 0.0, x)
         return jnp.where(passes, u_ref, safe), ~passes, infeasible & ~passes
 
     n = pos.shape[0]
     u_ref = setpoint[:, :3]
-    vel, changed, fallback = jax.vmap(one)(jnp.arange(n), pos, u_ref)
+    command, changed, fallback = jax.vmap(one)(jnp.arange(n), pos, vel, u_ref)
     on = p.enabled & flying
-    vel = jnp.where(on[:, None], vel, u_ref)
+    command = jnp.where(on[:, None], command, u_ref)
     changed, fallback = changed & on, fallback & on
-    out = jnp.concatenate([vel, setpoint[:, 3:]], -1)
-    return ShieldResult(setpoint=out, intervened=changed, correction=jnp.linalg.norm(vel - u_ref, axis=-1), fallback=fallback)
+    out = jnp.concatenate([command, setpoint[:, 3:]], -1)
+    return ShieldResult(setpoint=out, intervened=changed, correction=jnp.linalg.norm(command - u_ref, axis=-1), fallback=fallback)
 
 
 def capture_permitted(p: ShieldParams, lawful: jax.Array) -> jax.Array:
