@@ -202,6 +202,7 @@ def test_sigkilled_run_resumes_to_bit_identical_parameters(tmp_path):
     assert parameter_digests(run) == parameter_digests(tmp_path / "whole")
 
 
+@pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_s2_starts_above_a_fresh_policy_after_s1_transfer(tmp_path):
     import jax
 

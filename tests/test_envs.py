@@ -22,7 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 EPISODES = 50  # seeded: the same 50 episodes every run (the scenario benchmarks fly 100 a family)
 
 
-@pytest.mark.parametrize("env_id", sorted(REGISTRY))
+# The heaviest families' baselines run with -m slow; benchmarks/scenarios/ flies every family's
+# baseline through its scenarios too.
+HEAVY_BASELINES = {"selfplay-v0", "payload-v0", "patrol-v0", "search-v0", "bvr-v0"}
+
+
+@pytest.mark.parametrize("env_id", [pytest.param(i, marks=pytest.mark.slow) if i in HEAVY_BASELINES else i for i in sorted(REGISTRY)])
 def test_scripted_baseline_succeeds_and_random_does_not(env_id):
     env, params = make(env_id)
     good = run_episodes(env, params, scripted(env), jax.random.PRNGKey(1), EPISODES)
@@ -121,6 +126,7 @@ def test_auto_reset_starts_a_new_episode_and_keeps_the_final_observation():
     assert not bool(state.truncated) and int(state.step) == 1 and not bool(state.info["episode_finished"])
 
 
+@pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_one_world_equals_the_same_world_in_a_batch():
     env, params = make("formation-v0")
     keys = jax.random.split(jax.random.PRNGKey(3), 64)

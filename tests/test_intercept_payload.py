@@ -127,6 +127,7 @@ def test_a_captured_hostile_descends_holds_and_is_no_longer_seen():
     np.testing.assert_allclose(slots[:, 0, 6] * obs.POS_SCALE, other, atol=3.0)
 
 
+@pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_capturing_inside_a_civilian_zone_is_a_hard_stop():
     env, params = make("intercept-v0")
     # The same baseline without its hold-fire rule (no zone ever counts as close).
@@ -234,6 +235,7 @@ def test_drops_happen_low_slow_and_inside_the_zone():
     assert signals["spoofed"].sum() > 0  # the drones flew through spoofing to their zones
 
 
+@pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_an_escort_that_ignores_the_interceptors_loses_payloads():
     env, params = make("payload-v0")
     # The same baseline flying its cruise layers all the way in, with no evasion.
@@ -247,6 +249,7 @@ def test_an_escort_that_ignores_the_interceptors_loses_payloads():
     assert not bool(jnp.any(bad.task.lost & bad.task.delivered)) and not bool(jnp.any(bad.task.lost & bad.task.carrying))
 
 
+@pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_an_escort_that_trusts_spoofed_gps_drops_nothing_in_the_spoofed_zones():
     env, params = make("payload-v0")
 

@@ -85,6 +85,7 @@ def _params_bytes(state) -> bytes:
     return b"".join(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves((state.actor, state.critic, state.opt_state)))
 
 
+@pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_two_identical_training_chunks_give_bit_identical_parameters():
     env, params = make("formation-v0")
     a = make_learner(TINY, env, params)
