@@ -357,3 +357,39 @@ def test_safety_summary_bounds_the_violation_rate():
     s = safety_summary(results)
     assert s["violation_episodes"] == 0 and 0.0 < s["violation_rate_upper_95"] < 0.003
     assert s["intervention_rate"] == pytest.approx(0.05) and s["mean_intervention_size_ms"] == pytest.approx(0.4)
+
+
+@pytest.mark.slow
+def test_evaluation_reports_a_trained_policy_with_and_without_the_shield(tmp_path, monkeypatch):
+    """A policy trained here (a tiny budget on the close-pair formation scenario) through
+    ``evaluate --compare-shield``: the same seeded episodes with the shield on and off, each
+    with its reward, success, violation rate and 95 % upper bound, and intervention rate."""
+    import json
+    from pathlib import Path
+
+    from conftest import TINY_LEARNER
+
+    from defoneos_mava import evaluate
+    from defoneos_mava.curriculum.runner import RunOptions, StageFailed, run
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(root)
+    cur = tmp_path / "pair.yaml"
+    cur.write_text(
+        "name: shield-eval\nstages:\n  - id: pair\n    env: tests/data/scn-formation-pair.yaml\n    episodes: 16\n"
+        f"    extra_episodes: 0\n    success_threshold: 1.0\n    eval_episodes: 10\n    overrides:\n      learner: {TINY_LEARNER}\n"
+        "      env: {episode_ticks: 100}\n"
+    )
+    with pytest.raises(StageFailed):  # a tiny budget does not pass the gate; the stage file stays
+        run(RunOptions(curriculum=cur, output=tmp_path / "run", progress=False))
+    out = tmp_path / "report"
+    evaluate.main(["--checkpoint", str(tmp_path / "run" / "stages" / "pair.npz"), "--scenario", "tests/data/scn-formation-pair.yaml",
+                   "--episodes", "20", "--compare-shield", "--report", str(out)])
+    summary = json.loads((out / "evaluation.json").read_text())
+    on, off = summary["shield_comparison"]["shield_on"], summary["shield_comparison"]["shield_off"]
+    for side in (on, off):
+        assert {"return_mean", "success_rate", "violation_rate", "violation_rate_upper_95", "intervention_rate"} <= set(side)
+        assert 0.0 < side["violation_rate_upper_95"] <= 1.0 and side["violation_rate"] <= side["violation_rate_upper_95"]
+    assert off["interventions"] == 0 and on["interventions"] > 0
+    assert on["violation_rate_upper_95"] == summary["safety"]["violation_rate_upper_95"]  # the report's own run is the shielded one
+    assert "shield" in (out / "evaluation.md").read_text().lower()
