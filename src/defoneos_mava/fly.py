@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from .errors import UserError, exit_on_user_error
-from .fileio import unwritable_folder_reason
+from .fileio import atomic_write, unwritable_folder_reason
 
 
 def parser() -> argparse.ArgumentParser:
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"Foxglove telemetry (incomplete flight): {args.record}", file=sys.stderr)
     if args.report:
         args.report.parent.mkdir(parents=True, exist_ok=True)
-        args.report.write_text(json.dumps(summary, indent=2) + "\n")
+        atomic_write(args.report, (json.dumps(summary, indent=2) + "\n").encode())
     m = summary["mission"]
     line = f"{summary['scenario']}: {'success' if m['success'] else 'no success'} after {m['seconds']:.1f} s on {args.vehicles} vehicle(s); return {m['team_return']:.2f}; log {log_path}"
     if "jax_reference" in summary:
