@@ -110,6 +110,18 @@ def test_the_redraw_command_writes_it_and_refuses_a_folder_without_results(run_d
     assert "Traceback" not in bad.stderr and not (tmp_path / "report.html").exists()
 
 
+def test_peak_device_memory_is_reported_where_the_backend_keeps_it(run_dir, tmp_path):
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    document = json.loads((copy / "results.json").read_text())
+    assert document["results"][0]["peak_device_memory_bytes"] is None  # the CPU keeps no allocator statistics
+    assert "Peak device memory" not in (copy / "report.md").read_text()
+    document["results"][0]["peak_device_memory_bytes"] = 3 * 2**30 + 2**29  # as an accelerator reports it
+    (copy / "results.json").write_text(json.dumps(document))
+    report.main([str(copy)])
+    assert "Peak device memory by the end of this stage: 3.50 GiB" in (copy / "report.md").read_text()
+
+
 NOW = 1_800_000_000
 
 

@@ -140,13 +140,15 @@ def test_write_czml_refuses_paths_it_cannot_write_and_leaves_nothing_behind(trac
     assert out.read_text() == text and sorted(p.name for p in tmp_path.iterdir()) == ["episode.czml"]
     with pytest.raises(UserError, match="is a folder"):
         check_output_file(tmp_path)
-    with pytest.raises(UserError, match="does not exist") as err:
-        write_czml(tmp_path / "no" / "such" / "x.czml", track)
-    assert str(tmp_path / "no" / "such") in str(err.value)
+    nested = tmp_path / "new" / "folders" / "x.czml"  # missing folders are made, as for every output
+    assert write_czml(nested, track) == nested.read_text()
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    with pytest.raises(UserError, match="does not exist"):
+    with pytest.raises(UserError, match="exists and is not a folder") as err:
         write_czml(blocker / "x.czml", track)
+    assert str(blocker / "x.czml") in str(err.value)
+    with pytest.raises(UserError, match="cannot create the folder"):
+        write_czml(blocker / "sub" / "x.czml", track)
     with pytest.raises(UserError, match="could not write the CZML|not writable"):
         write_czml(Path("/proc/episode.czml"), track)  # a folder no one can add files to, root included
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
@@ -158,7 +160,7 @@ def test_replay_cli_refuses_a_bad_czml_or_viewer_path_before_replaying(tmp_path,
     # The run folder does not exist either: the output path is checked first, so that is the
     # error, and no replay (minutes on a real run) is wasted on output that cannot be written.
     for extra, expected in (
-        (["--czml", str(tmp_path / "missing" / "x.czml")], "the folder for the CZML output does not exist"),
+        (["--czml", str(Path(__file__) / "x.czml")], "CZML output: exists and is not a folder"),
         (["--czml", str(tmp_path)], "is a folder"),
         (["--viewer", str(Path(__file__))], "the viewer folder exists and is not empty"),
     ):

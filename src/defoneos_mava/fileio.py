@@ -81,3 +81,12 @@ def unwritable_folder_reason(folder: str | Path) -> str | None:
     if not os.access(probe, os.W_OK | os.X_OK):
         return "the folder is not writable" if probe == folder else f"cannot create the folder: {probe} is not writable"
     return None
+
+
+def unwritable_file_reason(path: str | Path) -> str | None:
+    """Why a new file could not be written at ``path`` (its folders are created as needed, as
+    ``atomic_write`` does), or None when it could; checked up front like the folder case."""
+    path = Path(path)
+    if path.is_dir():
+        return "is a folder"
+    return unwritable_folder_reason(path.parent if str(path.parent) else Path("."))

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from .errors import UserError, exit_on_user_error
-from .fileio import atomic_write, unwritable_folder_reason
+from .fileio import atomic_write, unwritable_file_reason
 
 
 def parser() -> argparse.ArgumentParser:
@@ -118,11 +118,9 @@ def _check_record_path(path: Path) -> None:
     """Fail before flying, not after landing, when the recording cannot be written."""
     if path.suffix != ".mcap":
         raise UserError("must name an .mcap file", file=path, field="--record")
-    if path.is_dir():
-        raise UserError("is a folder", file=path, field="--record", fix="name a file, e.g. flight.mcap")
-    reason = unwritable_folder_reason(path.parent)
+    reason = unwritable_file_reason(path)
     if reason:
-        raise UserError(reason, file=path.parent, field="--record", fix="pick a folder you can write to")
+        raise UserError(reason, file=path, field="--record", fix="name a file in a folder you can write to, e.g. flight.mcap")
 
 
 def _tak_stream(url: str | None, scenario_id: str, seed: int, episode: int, vehicles: int):

@@ -150,7 +150,7 @@ def write_report(run_dir: Path, run: dict, results: list[dict]) -> Path:
         "",
         "Gate: one-sided 95 % Wilson lower bound of the evaluation success rate >= the threshold, and no hard-stop event, "
         "over seeded evaluation episodes disjoint from the training ones. Rewards are per active agent per second of flight. "
-        "Wall time includes compilation and evaluation. Audit records arrive with the audit log (issue #6).",
+        "Wall time includes compilation and evaluation. Audit records: the entries the stage wrote to the signed, hash-chained audit log.",
         "",
         *_stage_rows(results),
         "",
@@ -158,7 +158,10 @@ def write_report(run_dir: Path, run: dict, results: list[dict]) -> Path:
         "",
     ]
     for r in results:
-        lines += [f"## {r['id']}", "", r.get("note", ""), "", f"![{r['id']} learning curve](plots/curve_{r['id']}.png)", ""]
+        lines += [f"## {r['id']}", "", r.get("note", ""), ""]
+        if r.get("peak_device_memory_bytes"):
+            lines += [f"Peak device memory by the end of this stage: {r['peak_device_memory_bytes'] / 2**30:.2f} GiB (the process's peak over its devices).", ""]
+        lines += [f"![{r['id']} learning curve](plots/curve_{r['id']}.png)", ""]
     path = run_dir / "report.md"
     atomic_write_bytes(path, "\n".join(lines).encode())
     write_html_report(run_dir, run, STAGE_HEADER, stage_cells(results), STAGE_NUMERIC, results)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import html
-import os
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +45,7 @@ from czml3.properties import (
 from czml3.types import Cartesian2Value, TimeInterval
 
 from ..errors import UserError
-from ..fileio import atomic_write
+from ..fileio import atomic_write, unwritable_file_reason
 from .track import Event, Track, Zone
 
 # A track has no wall-clock time (a simulated episode begins at t = 0), so the scene is pinned
@@ -218,16 +217,12 @@ def _zone_packet(track: Track, i: int, zone: Zone, open_top_m: float) -> Packet:
 
 
 def check_output_file(path: Path, what: str = "CZML output") -> Path:
-    """Refuse, before any work is done, a path that cannot take a new file: a folder, a missing
-    or read-only parent folder."""
+    """Refuse, before any work is done, a path that cannot take a new file (a folder, or a
+    folder that cannot be created or written)."""
     path = Path(path)
-    if path.is_dir():
-        raise UserError(f"{what} {path} is a folder", file=path, fix="name a file, e.g. episode.czml")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise UserError(f"the folder for the {what} does not exist", file=parent, fix=f"create it or choose another path for {path.name}")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"the folder for the {what} is not writable", file=parent, fix="choose a folder you can write to")
+    reason = unwritable_file_reason(path)
+    if reason:
+        raise UserError(f"{what}: {reason}", file=path, fix="name a file in a folder you can write to, e.g. episode.czml")
     return path
 
 
