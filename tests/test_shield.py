@@ -78,7 +78,9 @@ def test_a_drone_already_closing_faster_than_the_curve_is_commanded_below_it():
     vel = jnp.asarray([[closing, 0.0, 0.0], [-closing, 0.0, 0.0]], jnp.float32)
     fast = sh.filter_setpoints(p, airspace(), jnp.zeros((0, 3)), pos, vel, jnp.ones(2, bool), sp)
     assert np.all(fast.intervened)
-    np.testing.assert_allclose(np.asarray(fast.setpoint[:, 0]), [b - sh.VELOCITY_FEEDBACK * 2.0, -(b - sh.VELOCITY_FEEDBACK * 2.0)], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(fast.setpoint[:, 0]), [b - 2.0, -(b - 2.0)], atol=1e-3)  # velocity_feedback 1
+    plain = sh.filter_setpoints(sh.default_shield(True, velocity_feedback=0.0), airspace(), jnp.zeros((0, 3)), pos, vel, jnp.ones(2, bool), sp)
+    np.testing.assert_allclose(np.asarray(plain.setpoint[:, 0]), [b, -b], atol=1e-3)  # 0: the plain curve
 
 
 def test_infeasible_constraints_fail_closed_to_a_braking_hover():

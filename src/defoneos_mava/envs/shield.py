@@ -40,12 +40,6 @@ from .signals import Airspace, inside_polygon
 SWEEPS = 20
 FEASIBLE_TOL = 0.2  # m/s: a residual above this after the sweeps counts as infeasible
 INACTIVE = 1e6  # bound of a constraint that does not apply (never binds)
-# The braking curve bounds the closing speed the drone is *commanded*; its actual velocity lags
-# the command. Where the actual closing speed already exceeds the bound (the geometry turned, a
-# teammate closed, a gust), the command is pulled below the bound by this many times the excess,
-# so the lagging velocity comes back under the curve instead of creeping up to it. Never looser
-# than the plain bound: a drone inside the curve sees no change.
-VELOCITY_FEEDBACK = 1.0
 FALLBACKS = ("hover", "best_effort")
 
 
@@ -59,6 +53,12 @@ class ShieldParams:
     max_decel: jax.Array  # () m/s^2 the braking curve assumes (well under what PX4 can make)
     response_s: jax.Array  # () s before braking bites: one tick held plus the velocity loop's lag
     recovery_gain: jax.Array  # () 1/s: inside the margin, recede at this speed per metre of breach
+    # The braking curve bounds the closing speed the drone is *commanded*; its actual velocity
+    # lags the command. Where the actual closing speed already exceeds the bound (the geometry
+    # turned, a teammate closed, a gust), the command is pulled below the bound by this many
+    # times the excess, so the lagging velocity comes back under the curve instead of creeping
+    # up to it. Never looser than the plain bound: a drone inside the curve sees no change.
+    velocity_feedback: jax.Array  # () dimensionless, >= 0 (0: the plain bound)
     civilian_keep_out: jax.Array  # () bool: civilian zones are keep-out circles like no-fly zones
     fallback_hover: jax.Array  # () bool: infeasible -> zero setpoint (else the best-effort iterate)
 
@@ -70,7 +70,7 @@ def default_shield(enabled: bool = False, **overrides: float) -> ShieldParams:
     f = jnp.float32
     values = dict(
         enabled=jnp.asarray(enabled), min_separation=f(4.0), margin=f(1.5), max_decel=f(4.0), response_s=f(0.6),
-        recovery_gain=f(1.0), civilian_keep_out=jnp.asarray(True), fallback_hover=jnp.asarray(True),
+        recovery_gain=f(1.0), velocity_feedback=f(1.0), civilian_keep_out=jnp.asarray(True), fallback_hover=jnp.asarray(True),
     )
     for k, v in overrides.items():
         values[k] = jnp.asarray(v, values[k].dtype)
@@ -214,11 +214,11 @@ def drone_constraints(index: jax.Array, pos: jax.Array, vel: jax.Array, team_pos
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
-def velocity_corrected(c: Constraints) -> jax.Array:
-    """The bounds lowered by ``VELOCITY_FEEDBACK`` times the excess of the actual closing speed
+def velocity_corrected(c: Constraints, p: ShieldParams) -> jax.Array:
+    """The bounds lowered by ``velocity_feedback`` times the excess of the actual closing speed
     over each (unchanged where the drone is inside the curve, and for inactive constraints)."""
     excess = jnp.maximum(c.closing - c.bound, 0.0)
-    return jnp.where(c.bound < INACTIVE / 2, c.bound - VELOCITY_FEEDBACK * excess, c.bound)
+    return jnp.where(c.bound < INACTIVE / 2, c.bound - p.velocity_feedback * excess, c.bound)
 
 
 def filter_setpoints(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, pos: jax.Array, vel: jax.Array, flying: jax.Array, setpoint: jax.Array) -> ShieldResult:
@@ -232,7 +232,7 @@ def filter_setpoints(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, p
 
     def one(index, own, own_vel, u_ref):
         c = drone_constraints(index, own, own_vel, pos, vel, flying, airspace, keep_out, p)
-        bound = velocity_corrected(c)
+        bound = velocity_corrected(c, p)
         passes = jnp.all(c.normal @ u_ref <= bound) & jnp.all(jnp.abs(u_ref) <= box)
         x, residual = project(u_ref, c.normal, bound, box)
         infeasible = residual > FEASIBLE_TOL

@@ -152,7 +152,7 @@ def shield_params(s: Scenario) -> safety.ShieldParams:
     c = s.safety
     return safety.default_shield(
         enabled=c.enabled, min_separation=c.min_separation_m, margin=c.margin_m, max_decel=c.max_decel_ms2,
-        response_s=c.response_s, civilian_keep_out=c.civilian_keep_out, fallback_hover=c.fallback == "hover",
+        response_s=c.response_s, velocity_feedback=c.velocity_feedback, civilian_keep_out=c.civilian_keep_out, fallback_hover=c.fallback == "hover",
     )
 
 

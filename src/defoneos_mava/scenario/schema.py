@@ -180,6 +180,7 @@ class Safety(pydantic.BaseModel):
     margin_m: float = pydantic.Field(1.5, ge=0.0, le=500.0, description="m kept clear of every boundary beyond the braking distance")
     max_decel_ms2: float = pydantic.Field(4.0, gt=0.0, le=30.0, description="m/s^2 the braking curve assumes")
     response_s: float = pydantic.Field(0.6, ge=0.0, le=10.0, description="s before braking bites (tick plus velocity-loop lag)")
+    velocity_feedback: float = pydantic.Field(1.0, ge=0.0, le=10.0, description="times the excess of the actual closing speed over the curve that the command is pulled below it")
     civilian_keep_out: bool = True
     fallback: Literal["hover", "best_effort"] = "hover"
 
