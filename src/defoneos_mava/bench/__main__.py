@@ -1,10 +1,11 @@
-"""``python -m defoneos_mava.bench physics [options]``: run a benchmark, print a table and
+"""``python -m defoneos_mava.bench physics|env|train|baseline [options]``: run a benchmark, print a table and
 write ``benchmarks/<name>-<machine>.json``."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -53,6 +54,16 @@ def parser() -> argparse.ArgumentParser:
     tr.add_argument("--repeats", type=int, default=3)
     tr.add_argument("--output", type=Path, default=Path("benchmarks"))
     tr.add_argument("--machine", default=None)
+    bl = sub.add_parser("baseline", help="another simulator (vmas, crazyflow) beside our jax backend at matched worlds x drones, as ratios")
+    bl.add_argument("--sims", default="vmas,crazyflow", help="comma list of vmas, crazyflow")
+    bl.add_argument("--airframe", default="strix")
+    bl.add_argument("--drones", type=_ints, default=[32], help="drones per world")
+    bl.add_argument("--total", type=_ints, default=[4096], help="drones in flight (worlds = total / drones)")
+    bl.add_argument("--ticks", type=int, default=20, help="50 ms ticks per timed call")
+    bl.add_argument("--substeps", type=int, default=10, help="our substeps per tick")
+    bl.add_argument("--repeats", type=int, default=5)
+    bl.add_argument("--output", type=Path, default=Path("benchmarks"))
+    bl.add_argument("--machine", default=None, help="name in the output file (default: detected)")
     tb = sub.add_parser("table", help="rewrite the generated tables in benchmarks/README.md from the JSON files")
     tb.add_argument("--dir", type=Path, default=Path("benchmarks"))
     return p
@@ -111,6 +122,50 @@ def run_physics(args: argparse.Namespace) -> dict:
         "over_mjx": ratios,
     }
     write_result(args.output, "physics", result)
+    return result
+
+
+def run_baseline(args: argparse.Namespace) -> dict:
+    from . import baseline
+
+    sims = baseline.parse_sims(args.sims)
+    baseline.require(sims)  # before anything runs: a missing simulator writes nothing
+    from . import physics
+    from .common import environment_record, git_commit, machine_name
+
+    ours_rows, rows, ratios = [], [], []
+    for total in args.total:
+        for drones in args.drones:
+            worlds = max(1, total // drones)
+            # Ours first, then each simulator, in this one process: the ratio's two numbers share
+            # the machine's state (load, clocks, thermal) as closely as a run can make them.
+            ours = physics.measure("jax", args.airframe, drones, worlds, args.ticks, args.substeps, False, args.repeats)
+            ours_rows.append(ours)
+            print(f"ours (jax)  drones/world={drones:3d} worlds={worlds:8d}  {ours['drone_ticks_per_s']:.3e} drone-ticks/s (finite={ours['finite']})", flush=True)
+            for sim in sims:
+                theirs = baseline.MEASURE[sim](drones, worlds, args.ticks, args.repeats)
+                rows.append(theirs)
+                q = baseline.ratio(ours, theirs)
+                ratios.append(q)
+                print(
+                    f"{sim:10s}  drones/world={drones:3d} worlds={worlds:8d}  {theirs['drone_ticks_per_s']:.3e} drone-ticks/s on {theirs['device']} "
+                    f"(finite={theirs['finite']}); ours/{sim} = {q['ours_over_theirs']:.1f}x",
+                    flush=True,
+                )
+    env = environment_record()
+    env["scipy_array_api"] = os.environ.get("SCIPY_ARRAY_API", "")
+    result = {
+        "benchmark": "baseline",
+        "unit": "drone-ticks/s (one drone, one 50 ms tick, that simulator's controller and integration substeps included)",
+        "machine": args.machine or machine_name(),
+        "commit": git_commit(Path.cwd()),
+        "environment": env,
+        "computes": {"ours": baseline.OURS.as_dict(), **{s: baseline.BASELINES[s].computes.as_dict() for s in sims}},
+        "ours": ours_rows,
+        "rows": rows,
+        "ratios": ratios,
+    }
+    write_result(args.output, "baseline", result)
     return result
 
 
@@ -187,6 +242,8 @@ def main(argv: list[str] | None = None) -> None:
         run_env(args)
     elif args.bench == "train":
         run_train(args)
+    elif args.bench == "baseline":
+        run_baseline(args)
     elif args.bench == "table":
         from .table import update_readme
 
