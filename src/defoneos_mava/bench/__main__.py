@@ -133,6 +133,7 @@ def run_baseline(args: argparse.Namespace) -> dict:
     from . import physics
     from .common import environment_record, git_commit, machine_name
 
+    commit = git_commit(Path.cwd())  # read before the run: the code measured, not the tree at its end
     ours_rows, rows, ratios = [], [], []
     for total in args.total:
         for drones in args.drones:
@@ -158,7 +159,7 @@ def run_baseline(args: argparse.Namespace) -> dict:
         "benchmark": "baseline",
         "unit": "drone-ticks/s (one drone, one 50 ms tick, that simulator's controller and integration substeps included)",
         "machine": args.machine or machine_name(),
-        "commit": git_commit(Path.cwd()),
+        "commit": commit,
         "environment": env,
         "computes": {"ours": baseline.OURS.as_dict(), **{s: baseline.BASELINES[s].computes.as_dict() for s in sims}},
         "ours": ours_rows,

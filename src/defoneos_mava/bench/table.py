@@ -60,10 +60,27 @@ def train_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def baseline_table(result: dict) -> str:
+    """Other simulators beside ours at the same worlds x drones: their rate, ours, the ratio."""
+    lines = _heading(result, f"baseline: {result['machine']}", "each simulator timed in the same process as our `jax` backend; what each computes per tick is under Baselines above.") + [
+        "| simulator | device | drones/world | worlds | drones in flight | their drone-ticks/s | ours | ours / theirs |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    rows = {(r["sim"], r["drones_per_world"], r["worlds"]): r for r in result["rows"]}
+    for q in result["ratios"]:
+        r = rows[(q["sim"], q["drones_per_world"], q["worlds"])]
+        lines.append(
+            f"| {q['sim']} {r['version']} | {r['device']} | {q['drones_per_world']} | {q['worlds']:,} | {r['drones_in_flight']:,} | "
+            f"{q['theirs_drone_ticks_per_s']:.3g} | {q['ours_drone_ticks_per_s']:.3g} | {q['ours_over_theirs']:.1f}x |"
+        )
+    return "\n".join(lines)
+
+
 def render(bench_dir: Path) -> str:
     parts = [physics_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("physics-*.json"))]
     parts += [env_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("env-*.json"))]
     parts += [train_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("train-*.json"))]
+    parts += [baseline_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("baseline-*.json"))]
     return "\n\n".join(parts)
 
 
