@@ -81,7 +81,8 @@ def test_both_baselines_run_beside_ours(tmp_path):
     # imported scipy without SCIPY_ARRAY_API=1, which the command sets before anything else.
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(SRC)}
     args = ["baseline", "--sims", "vmas,crazyflow", "--drones", "2", "--total", "8", "--ticks", "2", "--repeats", "2", "--output", str(tmp_path), "--machine", "test"]
-    out = subprocess.run([sys.executable, "-m", "defoneos_mava.bench", *args], capture_output=True, text=True, env=env, timeout=600)
+    # cwd: crazyflow's MuJoCo writes MUJOCO_LOG.TXT where it runs.
+    out = subprocess.run([sys.executable, "-m", "defoneos_mava.bench", *args], capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads((tmp_path / "baseline-test.json").read_text())
     assert result["benchmark"] == "baseline" and set(result["computes"]) == {"ours", "vmas", "crazyflow"}

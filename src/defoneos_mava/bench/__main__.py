@@ -62,6 +62,7 @@ def parser() -> argparse.ArgumentParser:
     bl.add_argument("--ticks", type=int, default=20, help="50 ms ticks per timed call")
     bl.add_argument("--substeps", type=int, default=10, help="our substeps per tick")
     bl.add_argument("--repeats", type=int, default=5)
+    bl.add_argument("--torch-threads", type=int, default=0, help="vmas on the CPU: torch intra-op threads (0: torch's default)")
     bl.add_argument("--output", type=Path, default=Path("benchmarks"))
     bl.add_argument("--machine", default=None, help="name in the output file (default: detected)")
     tb = sub.add_parser("table", help="rewrite the generated tables in benchmarks/README.md from the JSON files")
@@ -134,6 +135,12 @@ def run_baseline(args: argparse.Namespace) -> dict:
     from .common import environment_record, git_commit, machine_name
 
     commit = git_commit(Path.cwd())  # read before the run: the code measured, not the tree at its end
+    if "vmas" in sims and args.torch_threads > 0:
+        # On a small shared CPU torch's default (one thread a core) can stall for whole
+        # scheduler quanta at every op; one thread was up to 60x faster here and steady.
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
     ours_rows, rows, ratios = [], [], []
     for total in args.total:
         for drones in args.drones:
