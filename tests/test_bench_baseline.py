@@ -109,4 +109,4 @@ def test_table_renders_a_baseline_file(tmp_path):
     result = {"machine": "test", "commit": "abc", "environment": env, "rows": [row], "ratios": [q]}
     (tmp_path / "baseline-test.json").write_text(json.dumps(result))
     text = update_readme(tmp_path).read_text()
-    assert "### baseline: test" in text and "| vmas 1.5.2 | cpu | 2 | 4 | 8 | 50 | 200 | 4.0x |" in text
+    assert "### baseline: test" in text and "| vmas 1.5.2 | cpu | 2 | 4 | 8 | 50 | 200 | 4x |" in text

@@ -71,7 +71,7 @@ def baseline_table(result: dict) -> str:
         r = rows[(q["sim"], q["drones_per_world"], q["worlds"])]
         lines.append(
             f"| {q['sim']} {r['version']} | {r['device']} | {q['drones_per_world']} | {q['worlds']:,} | {r['drones_in_flight']:,} | "
-            f"{q['theirs_drone_ticks_per_s']:.3g} | {q['ours_drone_ticks_per_s']:.3g} | {q['ours_over_theirs']:.1f}x |"
+            f"{q['theirs_drone_ticks_per_s']:.3g} | {q['ours_drone_ticks_per_s']:.3g} | {q['ours_over_theirs']:.2g}x |"
         )
     return "\n".join(lines)
 
