@@ -61,6 +61,14 @@ def test_missing_reports_only_what_fails_to_import():
     assert baseline.missing(["vmas", "crazyflow"], importer) == ["vmas"]
 
 
+def test_crazyflow_refusing_scipy_is_one_clear_error():
+    def importer(name: str):
+        raise RuntimeError("scipy has already been imported and the 'SCIPY_ARRAY_API' environment variable has not been set")
+
+    with pytest.raises(baseline.UserError, match="SCIPY_ARRAY_API=1"):
+        baseline.missing(["crazyflow"], importer)
+
+
 def test_ratio_is_ours_over_theirs_at_matched_sizes():
     ours = {"drones_per_world": 4, "worlds": 8, "drone_ticks_per_s": 300.0}
     theirs = {"sim": "vmas", "drones_per_world": 4, "worlds": 8, "drone_ticks_per_s": 100.0}

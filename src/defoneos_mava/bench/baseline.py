@@ -131,6 +131,10 @@ def missing(sims: list[str], importer: Callable[[str], Any] = importlib.import_m
             importer(BASELINES[s].module)
         except ImportError:
             gone.append(s)
+        except RuntimeError as err:  # crazyflow's own refusal, when scipy came in first without the flag
+            if "SCIPY_ARRAY_API" not in str(err):
+                raise
+            raise UserError("crazyflow refuses to load: scipy was imported before SCIPY_ARRAY_API=1 was set", field="--sims", fix="export SCIPY_ARRAY_API=1 before starting Python") from None
     return gone
 
 
