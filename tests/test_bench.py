@@ -38,3 +38,25 @@ def test_env_benchmark_reports_every_id(tmp_path):
     (row,) = result["rows"]
     assert row["env_id"] == "hover-v0" and row["agent_steps_per_s"] > 0 and row["finite"]
     assert "| hover-v0 |" in update_readme(tmp_path).read_text()
+
+
+def test_a_physics_run_cut_off_keeps_the_rows_it_measured(tmp_path, monkeypatch):
+    # A device call's time limit kills the benchmark mid-run; what it measured must be on disk.
+    from defoneos_mava.bench import physics
+
+    measured = physics.measure
+    calls = []
+
+    def measure_then_get_killed(*args, **kwargs):
+        if calls:
+            raise KeyboardInterrupt  # stands in for the limit's signal arriving during the second row
+        calls.append(args)
+        return measured(*args, **kwargs)
+
+    monkeypatch.setattr(physics, "measure", measure_then_get_killed)
+    try:
+        main(["physics", "--backends", "jax", "--drones", "1,2", "--total", "4", "--ticks", "2", "--repeats", "1", "--output", str(tmp_path), "--machine", "test"])
+    except KeyboardInterrupt:
+        pass
+    (row,) = json.loads((tmp_path / "physics-test.json").read_text())["rows"]
+    assert row["drones_per_world"] == 1 and row["drone_ticks_per_s"] > 0

@@ -72,7 +72,6 @@ def parser() -> argparse.ArgumentParser:
 
 def run_physics(args: argparse.Namespace) -> dict:
     from . import physics
-    from .common import environment_record, git_commit, machine_name, peak_memory_bytes
 
     backends = [b for b in args.backends.split(",") if b]
     for b in backends:
@@ -94,6 +93,7 @@ def run_physics(args: argparse.Namespace) -> dict:
                         print(f"{backend} drones/world={drones} worlds={worlds}: FAILED {type(err).__name__}: {str(err)[:2000]}", flush=True)
                         continue
                     rows.append(row)
+                    _write_physics(args, rows)  # after every row, so a run cut off at its limit keeps what it measured
                     print(
                         f"{backend:5s} unroll={str(unroll):5s} block={block if backend == 'fused' else '-':>4} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
@@ -102,7 +102,16 @@ def run_physics(args: argparse.Namespace) -> dict:
                     )
     if not rows:
         raise UserError("no benchmark row ran (every backend failed; see the lines above)", field="--backends")
-    # MJX-to-JAX ratio at matched sizes.
+    result = _write_physics(args, rows)
+    for q in result["over_mjx"]:
+        print(f"{q['backend']}/mjx throughput at {q['drones_per_world']} drones x {q['worlds']} worlds: {q['over_mjx']:.1f}x")
+    return result
+
+
+def _write_physics(args: argparse.Namespace, rows: list[dict]) -> dict:
+    """The physics result so far, with the MJX-to-JAX ratios at matched sizes, written out."""
+    from .common import environment_record, git_commit, machine_name, peak_memory_bytes
+
     ratios = []
     for r in rows:
         if r["backend"] != "mjx":
@@ -110,8 +119,6 @@ def run_physics(args: argparse.Namespace) -> dict:
         for j in rows:
             if j["backend"] in ("jax", "fused") and not j["unroll"] and (j["drones_per_world"], j["worlds"]) == (r["drones_per_world"], r["worlds"]):
                 ratios.append({"backend": j["backend"], "fused_block": j["fused_block"], "drones_per_world": r["drones_per_world"], "worlds": r["worlds"], "over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"]})
-    for q in ratios:
-        print(f"{q['backend']}/mjx throughput at {q['drones_per_world']} drones x {q['worlds']} worlds: {q['over_mjx']:.1f}x")
     result = {
         "benchmark": "physics",
         "unit": "drone-ticks/s (one drone, one 50 ms tick, controller and all substeps)",
@@ -142,6 +149,24 @@ def run_baseline(args: argparse.Namespace) -> dict:
 
         torch.set_num_threads(args.torch_threads)
     ours_rows, rows, ratios = [], [], []
+    env = environment_record()
+    env["scipy_array_api"] = os.environ.get("SCIPY_ARRAY_API", "")
+
+    def write_baseline() -> dict:
+        result = {
+            "benchmark": "baseline",
+            "unit": "drone-ticks/s (one drone, one 50 ms tick, that simulator's controller and integration substeps included)",
+            "machine": args.machine or machine_name(),
+            "commit": commit,
+            "environment": env,
+            "computes": {"ours": baseline.OURS.as_dict(), **{s: baseline.BASELINES[s].computes.as_dict() for s in sims}},
+            "ours": ours_rows,
+            "rows": rows,
+            "ratios": ratios,
+        }
+        write_result(args.output, "baseline", result)
+        return result
+
     for total in args.total:
         for drones in args.drones:
             worlds = max(1, total // drones)
@@ -155,26 +180,13 @@ def run_baseline(args: argparse.Namespace) -> dict:
                 rows.append(theirs)
                 q = baseline.ratio(ours, theirs)
                 ratios.append(q)
+                write_baseline()  # after every pair, as the other benchmarks do
                 print(
                     f"{sim:10s}  drones/world={drones:3d} worlds={worlds:8d}  {theirs['drone_ticks_per_s']:.3e} drone-ticks/s on {theirs['device']} "
                     f"(finite={theirs['finite']}); ours/{sim} = {q['ours_over_theirs']:.1f}x",
                     flush=True,
                 )
-    env = environment_record()
-    env["scipy_array_api"] = os.environ.get("SCIPY_ARRAY_API", "")
-    result = {
-        "benchmark": "baseline",
-        "unit": "drone-ticks/s (one drone, one 50 ms tick, that simulator's controller and integration substeps included)",
-        "machine": args.machine or machine_name(),
-        "commit": commit,
-        "environment": env,
-        "computes": {"ours": baseline.OURS.as_dict(), **{s: baseline.BASELINES[s].computes.as_dict() for s in sims}},
-        "ours": ours_rows,
-        "rows": rows,
-        "ratios": ratios,
-    }
-    write_result(args.output, "baseline", result)
-    return result
+    return write_baseline()
 
 
 def write_result(output: Path, name: str, result: dict) -> Path:
