@@ -331,8 +331,10 @@ def test_scenario_safety_section(tmp_path):
 
     _, params = build_env(load_scenario(_scenario_with(tmp_path, None)))
     assert bool(params.shield.enabled) and float(params.shield.min_separation) == 4.0  # on by default in scenarios
-    _, params = build_env(load_scenario(_scenario_with(tmp_path, {"enabled": False, "min_separation_m": 6.5, "fallback": "best_effort"})))
+    assert float(params.shield.velocity_feedback) == 1.0
+    _, params = build_env(load_scenario(_scenario_with(tmp_path, {"enabled": False, "min_separation_m": 6.5, "fallback": "best_effort", "velocity_feedback": 0.5})))
     assert not bool(params.shield.enabled) and float(params.shield.min_separation) == 6.5 and not bool(params.shield.fallback_hover)
+    assert float(params.shield.velocity_feedback) == 0.5
     with pytest.raises(UserError) as err:
         load_scenario(_scenario_with(tmp_path, {"min_separation_m": -1.0}))
     assert "safety" in str(err.value) and "min_separation_m" in str(err.value)
