@@ -406,6 +406,31 @@ def test_adapter_reports_a_refused_arm_and_exits_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_adapter_accepts_a_land_refused_because_the_vehicle_is_already_down(tmp_path, capsys):
+    """PX4 refuses to land a vehicle that is not flying; when that vehicle disarmed a moment
+    before the command arrived, the adapter's telemetry still shows it armed. The refusal is the
+    goal already met, not an error (seen in a loaded run: a policy put the leader down)."""
+    w = _bare_pair()
+    vehicle = w.endpoint.vehicles[0]
+    original = vehicle.command
+
+    def down_just_before_land(msg, kin, now):
+        if int(msg.command) == px4.CMD_NAV_LAND and vehicle.armed:
+            vehicle._disarm()  # it touched down and disarmed just before the command came in
+        return original(msg, kin, now)
+
+    vehicle.command = down_just_before_land
+    from defoneos_mava import fly
+
+    endpoints = ",".join(f"udpin:127.0.0.1:{w.config.offboard_port_base + i}" for i in range(2))
+    try:
+        fly.main(["--policy", "scripted", "--scenario", str(FORMATION_PAIR), "--vehicles", "2", "--endpoints", endpoints, "--connect-timeout", "60", "--log", str(tmp_path / "f.mcap")])
+    finally:
+        w.close()
+    assert not vehicle.armed and "refused" not in capsys.readouterr().err  # the patched path ran, and passed
+
+
+@pytest.mark.slow
 def test_adapter_reports_a_lost_link(tmp_path, capsys):
     """The endpoint goes away once the vehicles are armed: one message, exit 2, and the adapter
     does not hang."""

@@ -46,6 +46,8 @@ POSITION_GAIN = 0.8  # 1/s: the positioning phase's P controller
 POSITION_SPEED_MAX = 4.0  # m/s
 AT_START_M = 0.4
 SETTLED_SPEED_MS = 0.25
+# s of wall time a refused vehicle has for its telemetry to show the command's goal already met
+REFUSAL_GRACE_S = 2.0
 
 
 # -- policies ---------------------------------------------------------------------------------
@@ -239,9 +241,15 @@ class Fleet:
 
     # -- commands -------------------------------------------------------------------------------
 
-    def command_all(self, what: str, command: int, params_for: Callable[[int], tuple[float, ...]], *, fix: str, only: list[int] | None = None) -> None:
-        """Send ``command`` to every vehicle (or those in ``only``) and insist each accepts it."""
-        pending = {}
+    def command_all(
+        self, what: str, command: int, params_for: Callable[[int], tuple[float, ...]], *, fix: str,
+        only: list[int] | None = None, already_done: Callable[[int], bool] | None = None,
+    ) -> None:
+        """Send ``command`` to every vehicle (or those in ``only``) and insist each accepts it.
+        A refusal from a vehicle that ``already_done`` says is where the command would put it
+        counts as done: telemetry lags the vehicle, so it is checked again for a grace period
+        (PX4 refuses to land a vehicle that touched down or disarmed a moment ago)."""
+        pending, refused = {}, {}
         for i, link in enumerate(self.links):
             if only is not None and i not in only:
                 continue
@@ -249,21 +257,27 @@ class Fleet:
             link.send_command(command, *params_for(i))
             pending[i] = time.monotonic()
         start = time.monotonic()
-        while pending:
+        while pending or refused:
             self.pump()
+            for i in list(refused):
+                if already_done is not None and already_done(i):
+                    del refused[i]
+                elif time.monotonic() - refused[i][0] > REFUSAL_GRACE_S:
+                    link, ack = self.links[i], refused[i][1]
+                    why = f" ({link.texts[-1]})" if link.texts else ""
+                    raise UserError(f"{link.describe()} refused {what}: {RESULT_NAMES.get(ack.result, ack.result)}{why}", field="--endpoints", fix=fix)
             for i in list(pending):
                 link = self.links[i]
                 ack = next((a for a in link.acks if a.command == command and a.result != mavlink.MAV_RESULT_IN_PROGRESS), None)
                 if ack is not None:
                     self.event("ack", vehicle=i, command=command, result=int(ack.result))
-                    if ack.result != mavlink.MAV_RESULT_ACCEPTED:
-                        why = f" ({link.texts[-1]})" if link.texts else ""
-                        raise UserError(f"{link.describe()} refused {what}: {RESULT_NAMES.get(ack.result, ack.result)}{why}", field="--endpoints", fix=fix)
                     del pending[i]
+                    if ack.result != mavlink.MAV_RESULT_ACCEPTED:
+                        refused[i] = (time.monotonic() if already_done else -math.inf, ack)
                 elif time.monotonic() - pending[i] > 1.0:  # PX4 clients retransmit commands
                     link.send_command(command, *params_for(i))
                     pending[i] = time.monotonic()
-            if time.monotonic() - start > self.config.ack_timeout_s:
+            if pending and time.monotonic() - start > self.config.ack_timeout_s:
                 who = ", ".join(self.links[i].describe() for i in pending)
                 raise UserError(f"no answer to {what} from {who} within {self.config.ack_timeout_s:g} s", field="--endpoints", fix="check the link; PX4 answers every COMMAND_LONG with a COMMAND_ACK")
             time.sleep(0.001)
@@ -398,9 +412,10 @@ def _episode(fleet: Fleet, mirror: Mirror, policy: Policy, env: SwarmEnv, config
 
 def _land(fleet: Fleet, config: FlyConfig) -> None:
     # A vehicle the policy already put on the ground is not flying: PX4 refuses to land it.
-    airborne = [i for i, l in enumerate(fleet.links) if l.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND]
+    down = lambda i: not fleet.links[i].armed or fleet.links[i].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+    airborne = [i for i in range(len(fleet.links)) if not down(i)]
     if airborne:
-        fleet.command_all("landing", px4.CMD_NAV_LAND, lambda i: (), fix="land the vehicles by hand (QGroundControl) and check their STATUSTEXT", only=airborne)
+        fleet.command_all("landing", px4.CMD_NAV_LAND, lambda i: (), fix="land the vehicles by hand (QGroundControl) and check their STATUSTEXT", only=airborne, already_done=down)
     fleet.streaming = False
     fleet.event("land", vehicles=airborne)
     on_ground = lambda: all(l.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND for l in fleet.links)
