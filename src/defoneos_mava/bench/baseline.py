@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from ..errors import UserError
+from .common import time_call
 
 TICK_S = 0.05  # one of our control ticks; every simulator is advanced this much per drone-tick
 INSTALL = "pip install -r requirements-baselines.lock (or pip install 'defoneos-mava[baselines]')"
@@ -152,17 +153,6 @@ def grid_xy(drones: int, spacing: float = 5.0) -> list[tuple[float, float]]:
     return [((i % side) * spacing, (i // side) * spacing) for i in range(drones)]
 
 
-def median_time(call: Callable[[], None], repeats: int) -> tuple[float, list[float]]:
-    """Median wall time of ``call()`` after one warm-up; ``call`` must block until done."""
-    call()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
-
-
 def _row(sim: str, version: str, device: str, drones: int, worlds: int, ticks: int, steps_per_tick: int, setup_s: float, median: float, times: list[float], finite: bool, **extra: Any) -> dict[str, Any]:
     return {
         "sim": sim,
@@ -228,7 +218,7 @@ def measure_vmas(drones: int, worlds: int, ticks: int, repeats: int, seed: int =
                 env.step(actions)
         sync()
 
-    median, times = median_time(call, repeats)
+    median, times = time_call(call, repeats)  # call() blocks itself (torch sync, block_until_ready)
     finite = all(bool(torch.isfinite(a.dynamics.drone_state).all()) and bool(torch.isfinite(a.state.pos).all()) for a in env.world.agents)
     # Proof that the drones moved: the mean climb or sink of the Drone's own z.
     moved = statistics.fmean(float(a.dynamics.drone_state[:, 11].abs().mean()) for a in env.world.agents)
@@ -262,9 +252,9 @@ def measure_crazyflow(drones: int, worlds: int, ticks: int, repeats: int, seed: 
         jax.block_until_ready(sim.data)
 
     t0 = time.perf_counter()
-    call()  # the first call compiles; timed separately from the warm-up median_time does
+    call()  # the first call compiles; timed separately from the warm-up time_call does
     compile_s = time.perf_counter() - t0
-    median, times = median_time(call, repeats)
+    median, times = time_call(call, repeats)  # call() blocks itself (torch sync, block_until_ready)
     finite = bool(jnp.all(jnp.isfinite(sim.data.states.pos))) and bool(jnp.all(jnp.isfinite(sim.data.states.rotor_vel)))
     moved = float(jnp.mean(jnp.linalg.norm(sim.data.states.pos - start, axis=-1)))  # proof that they flew
     return _row("crazyflow", version("crazyflow"), platform, drones, worlds, ticks, steps_per_tick, setup_s, median, times, finite, mean_displacement_m=moved, compile_s=round(compile_s, 3), settings={"dynamics": CRAZYFLOW_DYNAMICS, "control": CRAZYFLOW_CONTROL, "integrator": CRAZYFLOW_INTEGRATOR, "freq_hz": CRAZYFLOW_FREQ})
