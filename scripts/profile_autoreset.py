@@ -1,0 +1,46 @@
+"""How much of an env step auto-reset costs: per-step time of the bare step, of the step under
+AutoReset, and of the vmapped reset alone (zero actions, 20 steps per jitted call, median of 3).
+
+    PYTHONPATH=src JAX_PLATFORMS=cpu .venv/bin/python scripts/profile_autoreset.py hover-v0,formation-v0,bvr-v0 8192
+
+The second argument is drones in flight; worlds = drones // drones per world.
+"""
+
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from defoneos_mava.envs.core import AutoReset
+from defoneos_mava.envs.registry import make
+
+STEPS = 20
+
+
+def per_step_s(fn, state) -> float:
+    compiled = jax.jit(lambda s: jax.lax.scan(lambda c, _: (fn(c), None), s, None, length=STEPS)[0]).lower(state).compile()
+    jax.block_until_ready(compiled(state))
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(state))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) / STEPS
+
+
+def main(ids: str, drones: int) -> None:
+    for env_id in ids.split(","):
+        env, params = make(env_id)
+        worlds = max(1, drones // env.n_drones)
+        state = jax.jit(jax.vmap(lambda k: env.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
+        actions = jnp.zeros((worlds, env.n_agents, 4))
+        bare = per_step_s(lambda s: jax.vmap(env.step)(s, actions), state)
+        auto = per_step_s(lambda s: jax.vmap(AutoReset(env).step)(s, actions), state)
+        reset = per_step_s(lambda s: jax.vmap(lambda st: env.reset(st.key, st.params))(s), state)
+        print(f"{env_id}: {worlds} worlds, ms per step: step {bare * 1e3:.2f}, step with auto-reset {auto * 1e3:.2f}, reset alone {reset * 1e3:.2f} ({reset / bare:.0%} of a step)")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], int(sys.argv[2]))
