@@ -4,6 +4,7 @@ resumes to bit-identical parameters."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import random
@@ -116,6 +117,36 @@ def test_unknown_env_override_and_bad_learner_override_fail_clearly(tmp_path):
     out = train(bad_learner, tmp_path / "b")
     assert out.returncode == 2 and "minibatches" in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "b" / "stages").exists()
+
+
+def test_bad_learner_flags_fail_before_the_run_folder_exists(tmp_path):
+    cur = tiny_curriculum(tmp_path, "name: t\nstages:\n" + hover_stage("s1", episodes=8))
+    for flags, words in [
+        (["--learner", "num_wrlds=8"], "--learner num_wrlds"),
+        (["--learner", "minibatches=3"], "--learner minibatches"),  # 8 x 10 rows do not split in 3
+        (["--learner", "num_worlds"], "KEY=VALUE"),
+        (["--stage-time-limit", "0"], "--stage-time-limit"),
+    ]:
+        out = train(cur, tmp_path / "run", *flags)
+        assert out.returncode == 2 and words in out.stderr and "Traceback" not in out.stderr, (flags, out.stderr)
+        assert not (tmp_path / "run").exists(), flags
+
+
+def test_stage_time_limit_takes_the_gate_and_stops_clearly(tmp_path):
+    # A budget no test could train through: the time limit ends the stage after its first chunk.
+    cur = tiny_curriculum(tmp_path, "name: t\nstages:\n" + hover_stage("s1", episodes=10**9, threshold=1.0) + hover_stage("s2", init_from="s1"))
+    run = tmp_path / "run"
+    out = train(cur, run, "--stage-time-limit", "0.001", "--learner", "num_worlds=4", "--learner", "actor_hidden=[16, 16]")
+    assert out.returncode == 3, out.stderr
+    assert "stage s1 did not pass its gate" in out.stderr and "--stage-time-limit" in out.stderr
+    doc = json.loads((run / "results.json").read_text())
+    (s1,) = doc["results"]
+    assert s1["stopped_by"] == "time limit" and s1["attempts"] == 1 and s1["learner"]["num_worlds"] == 4 and s1["learner"]["actor_hidden"] == [16, 16]
+    assert doc["run"]["learner"] == {"num_worlds": 4, "actor_hidden": [16, 16]} and doc["run"]["stage_time_limit_s"] == 0.001
+    assert not (run / "stages" / "s2.npz").exists()
+    # A resume must size the learner the same way.
+    other = train(cur, run, "--resume", "--learner", "num_worlds=8")
+    assert other.returncode == 2 and "learner" in other.stderr
 
 
 def test_failed_gate_stops_the_run_with_a_report_and_exit_3(tmp_path):

@@ -30,6 +30,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--from-run", type=Path, default=None, help="a finished run folder whose stages can serve init_from")
     p.add_argument("--audit-key", type=Path, default=None, help="Ed25519 private key that signs the audit log (python -m defoneos_mava.audit keygen); default: a run-local key in RUN/audit/keys/, which proves integrity, not authorship")
     p.add_argument("--rewards", type=Path, default=None, help="reward registry file (default: rewards/registry.yaml); re-read between chunks when it changes")
+    p.add_argument(
+        "--learner", action="append", default=[], metavar="KEY=VALUE",
+        help="set a learner hyperparameter (a PPOConfig field, e.g. num_worlds=8192) for every stage, over the preset and the stages' overrides; repeatable",
+    )
+    p.add_argument("--stage-time-limit", type=float, default=None, metavar="SECONDS", help="stop a stage's training after this much wall time and take its gate one last time")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     p.add_argument(
         "--distributed", action="store_true",
@@ -57,6 +62,7 @@ def main(argv: list[str] | None = None) -> None:
     options = RunOptions(
         curriculum=args.curriculum, output=output, stages=args.stages, resume=args.resume, preset=args.preset,
         seed=args.seed, checkpoint_every=args.checkpoint_every, from_run=args.from_run, audit_key=args.audit_key, rewards=args.rewards, progress=not args.no_progress and sys.stderr.isatty(),
+        learner=parse_learner_settings(args.learner), stage_time_limit_s=_positive_seconds(args.stage_time_limit),
     )
     try:
         results = run(options)
@@ -66,6 +72,33 @@ def main(argv: list[str] | None = None) -> None:
     for r in results:
         print(f"{r['id']}: {r['gate_summary']} ({r['episodes']:,} episodes, {r['wall_s']:.0f} s, {r['agent_steps_per_s']:.3g} agent-steps/s)")
     print(f"report: {output / 'report.md'}")
+
+
+def parse_learner_settings(items: list[str]) -> dict:
+    """``--learner KEY=VALUE`` items as a dict; each VALUE is read as YAML (8192, 1e-3, [64, 64]).
+    The fields and ranges are checked with the stage's whole PPOConfig."""
+    import yaml
+
+    from .errors import UserError
+
+    settings = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"{item!r} is not KEY=VALUE", field="--learner", fix="write e.g. --learner num_worlds=8192")
+        try:
+            settings[key.strip()] = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise UserError(f"the value {text!r} does not read as YAML", field=f"--learner {key.strip()}", fix="write a number, a word or a list such as [128, 128]") from None
+    return settings
+
+
+def _positive_seconds(value: float | None) -> float | None:
+    from .errors import UserError
+
+    if value is not None and not value > 0:
+        raise UserError(f"{value} is not a positive number of seconds", field="--stage-time-limit", fix="pass e.g. --stage-time-limit 300, or leave it out")
+    return value
 
 
 if __name__ == "__main__":

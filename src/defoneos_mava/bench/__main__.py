@@ -1,9 +1,10 @@
-"""``python -m defoneos_mava.bench physics|env|train|baseline [options]``: run a benchmark, print a table and
+"""``python -m defoneos_mava.bench physics|env|train|baseline|profile [options]``: run a benchmark, print a table and
 write ``benchmarks/<name>-<machine>.json``."""
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -49,8 +50,9 @@ def parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="MAPPO updates end to end: agent-steps/s for registered ids")
     tr.add_argument("--ids", default="formation-v0", help="comma list of registered ids (empty: all)")
     tr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
-    tr.add_argument("--rollout-len", type=int, default=64)
-    tr.add_argument("--minibatches", type=int, default=4)
+    tr.add_argument("--rollout-len", type=_ints, default=[64], help="comma list of rollout lengths")
+    tr.add_argument("--minibatches", type=_ints, default=[4], help="comma list of minibatch counts")
+    tr.add_argument("--epochs", type=int, default=4)
     tr.add_argument("--repeats", type=int, default=3)
     tr.add_argument("--output", type=Path, default=Path("benchmarks"))
     tr.add_argument("--machine", default=None)
@@ -65,6 +67,12 @@ def parser() -> argparse.ArgumentParser:
     bl.add_argument("--torch-threads", type=int, default=0, help="vmas on the CPU: torch intra-op threads (0: torch's default)")
     bl.add_argument("--output", type=Path, default=Path("benchmarks"))
     bl.add_argument("--machine", default=None, help="name in the output file (default: detected)")
+    pr = sub.add_parser("profile", help="an env step timed whole and in its parts, with kernel counts")
+    pr.add_argument("--ids", default="hover-v0,bvr-v0", help="comma list of registered ids")
+    pr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
+    pr.add_argument("--repeats", type=int, default=10)
+    pr.add_argument("--output", type=Path, default=Path("benchmarks"))
+    pr.add_argument("--machine", default=None)
     tb = sub.add_parser("table", help="rewrite the generated tables in benchmarks/README.md from the JSON files")
     tb.add_argument("--dir", type=Path, default=Path("benchmarks"))
     return p
@@ -216,15 +224,34 @@ def run_env(args: argparse.Namespace) -> dict:
 def run_train(args: argparse.Namespace) -> dict:
     from . import train as train_bench
 
-    unit = "agent-steps/s of MAPPO training (rollout with the policy, GAE, 4 epochs of minibatch updates)"
+    unit = "agent-steps/s of MAPPO training (rollout with the policy, GAE, the epochs of minibatch updates)"
+    rows = []
+    for env_id in _registered_ids(args.ids):
+        for worlds, rollout_len, minibatches in itertools.product(args.worlds, args.rollout_len, args.minibatches):
+            row = train_bench.measure(env_id, worlds, rollout_len, minibatches, args.repeats, args.epochs)
+            rows.append(row)
+            print(
+                f"{env_id:14s} agents={row['agents']:2d} worlds={worlds:6d} T={rollout_len:3d} epochs={args.epochs} minibatches={minibatches:3d}  "
+                f"{row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)",
+                flush=True,
+            )
+            _write_rows(args, "train", unit, rows)  # after every row, as above
+    return _write_rows(args, "train", unit, rows)
+
+
+def run_profile(args: argparse.Namespace) -> dict:
+    from . import profile
+
+    unit = "ms per call of each part of one env step, vmapped over the worlds; kernels launched per call"
     rows = []
     for env_id in _registered_ids(args.ids):
         for worlds in args.worlds:
-            row = train_bench.measure(env_id, worlds, args.rollout_len, args.minibatches, args.repeats)
+            row = profile.measure(env_id, worlds, args.repeats)
             rows.append(row)
-            print(f"{env_id:14s} agents={row['agents']:2d} worlds={worlds:6d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
-            _write_rows(args, "train", unit, rows)  # after every row, as above
-    return _write_rows(args, "train", unit, rows)
+            parts = "  ".join(f"{k} {v['median_ms']:.3f} ms/{v['kernels']}k" for k, v in row["parts"].items())
+            print(f"{env_id:14s} worlds={worlds:7d}  {parts}", flush=True)
+            _write_rows(args, "profile", unit, rows)
+    return _write_rows(args, "profile", unit, rows)
 
 
 def _registered_ids(text: str | None) -> list[str]:
@@ -264,6 +291,8 @@ def main(argv: list[str] | None = None) -> None:
         run_train(args)
     elif args.bench == "baseline":
         run_baseline(args)
+    elif args.bench == "profile":
+        run_profile(args)
     elif args.bench == "table":
         from .table import update_readme
 

@@ -13,11 +13,11 @@ from ..envs.registry import make
 from ..learn.mappo import PPOConfig, make_learner
 
 
-def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeats: int) -> dict[str, Any]:
+def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeats: int, epochs: int = 4) -> dict[str, Any]:
     from .common import peak_memory_bytes, time_call
 
     env, params = make(env_id)
-    config = PPOConfig(num_worlds=worlds, rollout_len=rollout_len, updates_per_chunk=1, epochs=4, minibatches=minibatches)
+    config = PPOConfig(num_worlds=worlds, rollout_len=rollout_len, updates_per_chunk=1, epochs=epochs, minibatches=minibatches)
     learner = make_learner(config, env, params)
     state = learner.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()

@@ -90,6 +90,12 @@ class RunOptions:
     from_run: Path | None = None  # another run folder whose stages/ may serve init_from
     audit_key: Path | None = None  # Ed25519 private key; default a run-local one under audit/keys/
     rewards: Path | None = None  # reward registry file; default the project's
+    # PPOConfig fields set for every stage on top of the preset and the stage's overrides
+    # (``--learner KEY=VALUE``): the operator's last word, so a GPU run can size the learner.
+    learner: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # Seconds of stage wall time after which a stage stops training and takes its gate one
+    # last time (pass or fail, as at the end of its budget): a cap for lent machines.
+    stage_time_limit_s: float | None = None
     # Called after every chunk with (stage id, chunk, learner): tests use it to change files mid-run.
     between_chunks: Callable[[str, int, Learner], None] | None = None
 
@@ -106,6 +112,7 @@ class StageProgress:
     window_episodes: int = 0  # training episodes since the last gate attempt
     window_successes: int = 0
     wall_s: float = 0.0
+    stopped_by: str = ""  # what ended training: "gate", "budget" or "time limit"
     world_steps: int = 0
     opponents: list[int] = dataclasses.field(default_factory=list)
 
@@ -136,6 +143,8 @@ def run(options: RunOptions) -> list[dict]:
     if options.preset not in PRESETS:
         raise UserError(f"unknown preset {options.preset!r}", field="--preset", fix=f"use one of {sorted(PRESETS)}")
     seed = curriculum.seed if options.seed is None else options.seed
+    for stage in stages:  # every stage's learner settings are checked before the run folder exists
+        _learner_config(options.preset, stage, options.curriculum, options.learner)
     if options.rewards is not None and not Path(options.rewards).is_file():
         raise UserError("reward registry file not found", file=options.rewards, field="--rewards", fix="pass a registry YAML file (see rewards/registry.yaml), or leave --rewards out for the project's")
     out = options.output
@@ -163,8 +172,9 @@ def run(options: RunOptions) -> list[dict]:
             if not result["passed"]:
                 if writer:
                     _close_log_and_report(ctx)
+                why = "its --stage-time-limit" if result["stopped_by"] == "time limit" else "budget plus extra budget"
                 raise StageFailed(
-                    f"stage {result['id']} did not pass its gate after {result['episodes']:,} episodes (budget plus extra budget): "
+                    f"stage {result['id']} did not pass its gate after {result['episodes']:,} episodes ({why}): "
                     f"{result['gate_summary']}. The run stops here; report: {out / 'report.md'}"
                 )
             _save_between_stages(ctx, index + 1)
@@ -220,7 +230,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
     setup_started = time.perf_counter()
     built = build_stage_env(stage.env, stage.overrides.env, file, registry_path=ctx.registry_path, rewards=stage.rewards)
     env, env_params = built.env, built.params
-    config = _learner_config(opts.preset, stage, file)
+    config = _learner_config(opts.preset, stage, file, opts.learner)
     learner = make_learner(config, env, env_params, devices=_devices(config, file, stage.id))
     stage_key = jax.random.fold_in(jax.random.PRNGKey(ctx.seed), [s.id for s in ctx.curriculum.stages].index(stage.id))
     evaluate = make_evaluator(env, env_params, stage.eval_episodes, digests=True)
@@ -248,13 +258,19 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
     with _progress_bar(opts.progress and ctx.writer) as bar:
         task = bar.add_task(stage.id, total=prog.budget, completed=prog.episodes, stage=stage.id, updates=0, rate="-", success="-")
         while True:
+            if _out_of_time(prog, opts):
+                gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
+                prog.stopped_by = "gate" if gate.passed else "time limit"
+                break
             if prog.episodes >= prog.budget:
                 gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
                 if gate.passed or prog.phase == "extra":
+                    prog.stopped_by = "gate" if gate.passed else "budget"
                     break
                 prog.phase, prog.budget = "extra", prog.budget + stage.extra_budget
                 bar.update(task, total=prog.budget)
                 if stage.extra_budget == 0:
+                    prog.stopped_by = "budget"
                     break
             t0 = time.perf_counter()
             state, metrics = learner.update_chunk(state)
@@ -285,6 +301,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
             if _gate_due(prog, stage, config):
                 gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
                 if gate.passed:
+                    prog.stopped_by = "gate"
                     break
             if prog.chunk % every == 0:
                 _save_in_stage(ctx, index, learner, state, pool, prog, note)
@@ -298,7 +315,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
         "id": stage.id, "env": stage.env, "passed": gate.passed, "episodes": prog.episodes, "world_steps": prog.world_steps,
         "agent_steps": steps, "wall_s": prog.wall_s, "agent_steps_per_s": steps / max(prog.wall_s, 1e-9),
         "threshold": stage.success_threshold, "gate": dataclasses.asdict(gate), "gate_summary": gate.summary(),
-        "attempts": prog.attempts, "note": note, "audit_records": audit.records,
+        "attempts": prog.attempts, "stopped_by": prog.stopped_by, "note": note, "audit_records": audit.records,
         "learner": config.model_dump(mode="json"), "elo": pool.document() if pool is not None else None,
         "peak_device_memory_bytes": _peak_device_memory(),
     }
@@ -312,6 +329,10 @@ def _peak_device_memory() -> int | None:
 
 
 # -- pieces of the stage loop -------------------------------------------------------------------
+
+
+def _out_of_time(prog: StageProgress, opts: RunOptions) -> bool:
+    return opts.stage_time_limit_s is not None and prog.chunk > 0 and prog.wall_s >= opts.stage_time_limit_s
 
 
 # The deterministic policy the gate flies usually does better than the stochastic one that
@@ -481,13 +502,20 @@ def stage_file_template(path: Path) -> dict:
     return {"actor": network(shapes["actor"]), "critic": network(shapes["critic"]), "value_norm": ValueNorm(mean=zero, var=zero, count=zero)}
 
 
-def _learner_config(preset: str, stage: Stage, file: Path) -> PPOConfig:
+def _learner_config(preset: str, stage: Stage, file: Path, command_line: dict[str, Any] | None = None) -> PPOConfig:
+    """The preset's sizes, then the stage's ``overrides.learner``, then ``--learner`` values."""
+    command_line = command_line or {}
     try:
-        return PPOConfig(**{**PRESETS[preset], **stage.overrides.learner})
+        return PPOConfig(**{**PRESETS[preset], **stage.overrides.learner, **command_line})
     except pydantic.ValidationError as err:
         first = err.errors()[0]
-        field = ".".join(str(p) for p in first["loc"]) or "(learner)"
-        raise UserError(first["msg"].removeprefix("Value error, "), file=file, field=f"stages.{stage.id}.overrides.learner.{field}", fix="see PPOConfig in learn/mappo.py for the fields and ranges") from None
+        field = ".".join(str(p) for p in first["loc"])
+        message = f"stage {stage.id}: " + first["msg"].removeprefix("Value error, ")
+        if field in command_line or (not field and command_line):  # a field, or a combination, the command line set
+            where = {"field": "--learner " + (field or ", ".join(f"{k}={v}" for k, v in command_line.items()))}
+        else:
+            where = {"file": file, "field": f"stages.{stage.id}.overrides.learner" + (f".{field}" if field else "")}
+        raise UserError(message, **where, fix="see PPOConfig in learn/mappo.py for the fields and ranges") from None
 
 
 def _last_good(out: Path) -> str:
@@ -631,6 +659,8 @@ def _run_identity(options: RunOptions, curriculum: Curriculum, stages: list[Stag
         "curriculum_sha256": hashlib.sha256(Path(options.curriculum).read_bytes()).hexdigest(),
         "stages": [s.id for s in stages],
         "preset": options.preset,
+        "learner": dict(options.learner),
+        "stage_time_limit_s": options.stage_time_limit_s,
         "seed": seed,
         "from_run": str(options.from_run) if options.from_run else None,
         "rewards": str(options.rewards or default_registry_path()),
@@ -645,11 +675,11 @@ def _check_resumable(out: Path, run_info: dict) -> None:
     if not path.exists():
         raise UserError("no run to resume here (run.json is missing)", file=out, fix="start the run without --resume")
     before = json.loads(path.read_text())
-    for key in ("curriculum_sha256", "stages", "preset", "seed"):
-        if before.get(key) != run_info[key]:
+    for key in ("curriculum_sha256", "stages", "preset", "learner", "seed"):
+        if before.get(key, {} if key == "learner" else None) != run_info[key]:
             raise UserError(
                 f"this run was started with {key} = {before.get(key)!r}, not {run_info[key]!r}",
-                file=path, fix="resume with the same curriculum file, --stages, --preset and --seed, or start a new --output",
+                file=path, fix="resume with the same curriculum file, --stages, --preset, --learner and --seed, or start a new --output",
             )
 
 

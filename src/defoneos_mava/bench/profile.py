@@ -1,0 +1,100 @@
+"""Where an env step's time goes: the step timed whole and in its parts (the physics tick alone,
+the safety filter, everything after physics, the reset that auto-reset runs), each part as its
+own jitted, vmapped call on the same worlds, with XLA's count of its kernels, FLOPs and bytes.
+
+A part timed alone is not exactly its share of the fused step (XLA fuses across the seams), but
+the parts say which piece to work on, and the kernel count says whether a piece is bound by
+launches (many small kernels at a few microseconds each) rather than by FLOPs or bytes."""
+
+from __future__ import annotations
+
+import re
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from ..sim import simulator as sim
+from ..envs.registry import make
+from ..sim.controller import VELOCITY_BOUNDS
+
+# Opcodes in an optimised HLO module that launch no kernel of their own.
+_NO_KERNEL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id", "replica-id"}
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*[^=]*?\s([a-z][a-z0-9\-]*)\(")
+
+
+def kernel_count(hlo_text: str) -> int:
+    """Instructions of the entry computation of an optimised HLO module that launch work: each
+    fusion, custom call (a library kernel), copy or other op outside a fusion. A proxy for the
+    kernels one call launches (a while loop's body would count once; the parts have none)."""
+    count, inside = 0, False
+    for line in hlo_text.splitlines():
+        if line.startswith("ENTRY"):
+            inside = True
+            continue
+        if inside:
+            if line.startswith("}"):
+                break
+            m = _INSTRUCTION.match(line)
+            if m and m.group(1) not in _NO_KERNEL:
+                count += 1
+    return count
+
+
+def _timed(fn, args: tuple, repeats: int) -> dict[str, Any]:
+    from .common import time_call
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    median, _ = time_call(lambda: compiled(*args), repeats)
+    cost = compiled.cost_analysis() or {}
+    if isinstance(cost, list):  # older jax returned one dict per computation
+        cost = cost[0] if cost else {}
+    return {
+        "median_ms": median * 1e3,
+        "compile_s": round(compile_s, 3),
+        "kernels": kernel_count(compiled.as_text()),
+        "flops": float(cost.get("flops", 0.0)),
+        "bytes_accessed": float(cost.get("bytes accessed", 0.0)),
+    }
+
+
+def measure(env_id: str, worlds: int, repeats: int) -> dict[str, Any]:
+    from .common import peak_memory_bytes
+
+    env, params = make(env_id)
+    state = jax.jit(jax.vmap(lambda k: env.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
+    n = env.n_agents
+    physics = sim.make_step(env.sim_config)
+
+    def commands(s, a):
+        # What ``step`` hands the physics: red's scripted actions beside blue's, in m/s.
+        if env.n_adversaries:
+            a = jnp.concatenate([a, jax.vmap(env.task.adversary_policy)(s)], axis=1)
+        return jnp.clip(a, -1.0, 1.0) * jnp.asarray(VELOCITY_BOUNDS)
+
+    cmd = jax.jit(commands)(state, actions)
+    keys = jax.random.split(jax.random.PRNGKey(2), worlds)
+    drones = jax.jit(jax.vmap(physics))(state.sim_params, state.sim, cmd, keys)
+    parts = {
+        "step": (lambda s, a: jax.vmap(env.step)(s, a), (state, actions)),
+        "physics": (jax.vmap(physics), (state.sim_params, state.sim, cmd, keys)),
+        "shield": (lambda s, c: jax.vmap(env.shield)(s, c[:, :n]), (state, cmd)),
+        "after_physics": (lambda s, d: jax.vmap(lambda st, dr: env.advance(st, dr))(s, d), (state, drones)),
+        "reset": (lambda s: jax.vmap(lambda st: env.reset(st.key, st.params))(s), (state,)),
+    }
+    rows = {name: _timed(fn, args, repeats) for name, (fn, args) in parts.items()}
+    step_ms = rows["step"]["median_ms"]
+    return {
+        "env_id": env_id,
+        "worlds": worlds,
+        "agents": env.n_agents,
+        "drones": env.n_drones,
+        "parts": rows,
+        "share_of_step": {k: v["median_ms"] / step_ms for k, v in rows.items() if k != "step"},
+        "drone_ticks_per_s": worlds * env.n_drones / (step_ms * 1e-3),
+        "process_peak_memory_bytes": peak_memory_bytes(),
+    }
