@@ -126,6 +126,34 @@ def test_auto_reset_starts_a_new_episode_and_keeps_the_final_observation():
     assert not bool(state.truncated) and int(state.step) == 1 and not bool(state.info["episode_finished"])
 
 
+@pytest.mark.parametrize("env_id", ["hover-v0", pytest.param("selfplay-v0", marks=pytest.mark.slow)])  # selfplay: red's actions given
+def test_batched_auto_reset_equals_vmapped_auto_reset_bit_for_bit(env_id):
+    # step_batch skips the resets on ticks where no episode ended; it must not change a bit,
+    # on ticks where none, some or all of the worlds' episodes end (staggered time limits).
+    env, params = make(env_id)
+    worlds = 6
+    keys = jax.random.split(jax.random.PRNGKey(5), worlds)
+    limits = jnp.array([3, 4, 4, 6, 50, 50], jnp.int32)
+    states = jax.vmap(lambda k, n: AutoReset(env).reset(k, replace(params, episode_ticks=n)))(keys, limits)
+    wrapped = AutoReset(env)
+    red = (lambda k: jax.random.uniform(k, (worlds, env.n_adversaries, 4), minval=-1.0, maxval=1.0)) if env.has_opponent_view else None
+    if red is None:
+        vmapped, batched = jax.jit(jax.vmap(lambda s, a: wrapped.step(s, a))), jax.jit(wrapped.step_batch)
+    else:
+        vmapped, batched = jax.jit(jax.vmap(wrapped.step)), jax.jit(wrapped.step_batch)
+    a, b = states, states
+    ended = []
+    for t in range(7):
+        k1, k2 = jax.random.split(jax.random.PRNGKey(100 + t))
+        acts = jax.random.uniform(k1, (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
+        extra = () if red is None else (red(k2),)
+        a, b = vmapped(a, acts, *extra), batched(b, acts, *extra)
+        ended.append(int(jnp.sum(a.info["episode_finished"])))
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            assert np.array_equal(np.asarray(x), np.asarray(y)), (env_id, t)
+    assert 0 in ended and max(ended) >= 2, ended  # ticks with no reset and with several
+
+
 @pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_one_world_equals_the_same_world_in_a_batch():
     env, params = make("formation-v0")

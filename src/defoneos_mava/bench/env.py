@@ -27,7 +27,7 @@ def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any
     env, params = make(env_id)
     wrapped = AutoReset(env)
     state0 = jax.jit(jax.vmap(lambda k: wrapped.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
-    step = jax.vmap(wrapped.step)
+    step = wrapped.step_batch  # as training steps its worlds
 
     @jax.jit
     def run(state, key):

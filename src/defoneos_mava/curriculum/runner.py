@@ -464,6 +464,7 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
     origin = "" if path.parent.parent == ctx.options.output else f" (from {path.parent.parent})"
     note = f"Started from {stage.init_from}'s actor{origin}" + (f" (first layer widened from {old_in} to {learner.actor_input_size} inputs with zero weights)" if widened else "")
     note += " and critic." if same_critic else "; fresh critic (its input, the global state, changed size)."
+    note += "" if prev["passed"] else f" {stage.init_from} had not passed its gate."
     return state, note
 
 
@@ -478,8 +479,8 @@ def _read_init_from(ctx: RunContext, stage: Stage) -> tuple[Path, dict]:
             file=ctx.options.curriculum, field="init_from",
             fix=f"run {stage.init_from} first (add it to --stages), or name a run that finished it with --from-run",
         )
-    prev, _ = ckpt.load(path, stage_file_template(path))
-    return path, prev
+    prev, doc = ckpt.load(path, stage_file_template(path))
+    return path, {**prev, "passed": bool((doc.get("gate") or {}).get("passed", True))}
 
 
 def stage_file_template(path: Path) -> dict:

@@ -622,9 +622,31 @@ class AutoReset:
         nxt = self.env.step(state, actions, adversary_actions)
         over = nxt.done | nxt.truncated
         fresh = self.env.reset(nxt.key, nxt.params)
-        out = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), fresh, nxt)
+        return self._restarted(nxt, over, jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), fresh, nxt))
+
+    def step_batch(self, states: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
+        """``step`` over a batch of worlds (the leading axis), equal to ``vmap(step)`` bit for
+        bit. Under ``vmap`` the reset is computed for every world on every tick and then
+        discarded where no episode ended; here it runs only on the ticks where some world's
+        episode ended, which most ticks are not (a reset costs as many kernels as the rest of
+        a step on a GPU)."""
+        step = jax.vmap(self.env.step) if adversary_actions is not None else jax.vmap(lambda s, a: self.env.step(s, a))
+        nxt = step(states, actions, adversary_actions) if adversary_actions is not None else step(states, actions)
+        over = nxt.done | nxt.truncated
+
+        def with_resets(n: EnvState) -> EnvState:
+            fresh = jax.vmap(self.env.reset)(n.key, n.params)
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(over.reshape(over.shape + (1,) * (a.ndim - 1)), a, b), fresh, n)
+
+        started = jax.lax.cond(jnp.any(over), with_resets, lambda n: n, nxt)
+        return jax.vmap(self._restarted)(nxt, over, started)
+
+    @staticmethod
+    def _restarted(nxt: EnvState, over: jax.Array, started: EnvState) -> EnvState:
+        """The new episode's state where one ended (else the stepped one), carrying the finished
+        step's reward, flags and signals and the finished episode's results in ``info``."""
         return replace(
-            out,
+            started,
             reward=nxt.reward,
             done=nxt.done,
             truncated=nxt.truncated,

@@ -12,7 +12,9 @@ finishes the route or on a crash.
 
 Per-step signals: ``distance`` (N,) m: the leader to its route point, a follower to its slot;
 ``progress`` (N,) m the leader closed this tick (0 for followers); ``reached`` (N,);
-``slot_error`` (N,) m (0 for the leader); ``crashed`` (N,).
+``slot_error`` (N,) m (0 for the leader); ``crashed`` (N,); ``team_closeness`` () the followers'
+mean closeness to their slots (1 - min(error / 5 m, 1)), which the leader's progress reward is
+scaled by, so that it is paid for progress the formation keeps up with (CTDE credit for the pace).
 
 Mission slots (90-99): for the leader, route point minus estimated position / 10 m (3) and that
 distance / 10 m; for a follower, slot (from the last heard leader position) minus estimated
@@ -34,6 +36,7 @@ from . import observations as obs
 from .core import EnvParams, EnvState, TaskStep, velocity_action
 
 MISSION_SCALE = 10.0
+CLOSENESS_SCALE = 5.0  # m: a follower this far from its slot has closeness 0
 
 
 @pytree_dataclass
@@ -67,6 +70,7 @@ class Formation:
         "slot_error": "m from a follower to its slot (0 for the leader)",
         "is_leader": "1 for the leader, 0 for followers",
         "in_slot": "1 while a follower is within success_rms of its slot",
+        "team_closeness": "team-wide: the followers' mean closeness to their slots, 1 in the slot falling to 0 at 5 m (1 with no followers)",
         "crashed": "1 on the tick this drone crashed",
     }
     layout: str = "obs_v1"
@@ -114,6 +118,9 @@ class Formation:
         new = FormationState(route=task.route, index=index, distance=new_dist, err_sq=err_sq, ticks=ticks, crashed_any=crashed_any)
         n = self.n_agents
         is_leader = jnp.arange(n) == 0
+        followers = params.team_mask & ~is_leader
+        closeness = 1.0 - jnp.minimum(slot_err / CLOSENESS_SCALE, 1.0)
+        team_closeness = jnp.where(jnp.any(followers), jnp.sum(jnp.where(followers, closeness, 0.0)) / jnp.maximum(jnp.sum(followers), 1), 1.0)
         signals = {
             "distance": jnp.where(is_leader, new_dist, slot_err),
             "progress": jnp.where(is_leader, progress, 0.0),
@@ -121,6 +128,7 @@ class Formation:
             "slot_error": slot_err,
             "is_leader": is_leader.astype(jnp.float32),
             "in_slot": (~is_leader & (slot_err < tp.success_rms)).astype(jnp.float32),
+            "team_closeness": team_closeness.astype(jnp.float32),
             "crashed": crashed.astype(jnp.float32),
         }
         return TaskStep(task=new, signals=signals, terminated=crashed_any | finished, success=finished & followers_ok & ~crashed_any)

@@ -242,9 +242,9 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             value = denormalise(state.value_norm, normalised_value(state.critic, view, glob))
             if selfplay:
                 red = red_actions(state.opponents, envs.opponent_obs, k_red)
-                nxt = jax.vmap(auto.step)(envs, action, red)
+                nxt = auto.step_batch(envs, action, red)
             else:
-                nxt = jax.vmap(auto.step)(envs, action)
+                nxt = auto.step_batch(envs, action)
             final = denormalise(state.value_norm, normalised_value(state.critic, nxt.info["final_agents_view"], nxt.info["final_global_state"]))
             info = {k: v for k, v in nxt.info.items() if not k.startswith("final_")}
             # The trajectory digest folds in each step's physical state, the actions taken from it
