@@ -345,22 +345,14 @@ terms:
     applies_to: agent
     unit: points per second in the slot
     description: A follower's closeness to its slot, 1 in it falling to 0 at 5 m.
-  - name: formation_progress
+  - name: leader_overspeed
     category: shaping
-    expression: progress * team_closeness
-    when: event
-    weight: 0.5
+    expression: overspeed
+    when: per_second
+    weight: -1
     applies_to: agent
-    unit: points per metre
-    description: Metres the leader closed on its route point, scaled by how well the followers hold their slots (a leader that outruns them earns nothing).
-  - name: formation_waypoint
-    category: shaping
-    expression: reached * team_closeness
-    when: event
-    weight: 10
-    applies_to: agent
-    unit: points per waypoint
-    description: A route point the leader reached, scaled by how well the followers hold their slots.
+    unit: points per second per m/s over the cruise speed
+    description: The formation leader flying faster than its followers can hold their slots.
   - name: episode_success
     category: shaping
     expression: success
@@ -468,7 +460,7 @@ terms:
 profiles:
   hover: {hover_hold: 20, crash: -10}
   waypoint: {waypoint_progress: 0.5, waypoint_reached: 10, crash: -10}
-  formation: {formation_progress: 0.5, formation_waypoint: 10, formation_slot: 20, episode_success: 50, crash: -10}
+  formation: {waypoint_progress: 0.5, waypoint_reached: 10, formation_slot: 20, leader_overspeed: -1, episode_success: 50, crash: -10}
   search: {target_found: 10, false_positive: -20, coverage_progress: 0.2, crash: -10}
   patrol: {patrol_refresh: 1, patrol_gap: -5, crash: -10}
   escort: {escort_station: 1, threat_detected: 5, ied_marked: 5, convoy_hit: -20, crash: -10}

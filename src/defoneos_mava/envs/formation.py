@@ -12,9 +12,9 @@ finishes the route or on a crash.
 
 Per-step signals: ``distance`` (N,) m: the leader to its route point, a follower to its slot;
 ``progress`` (N,) m the leader closed this tick (0 for followers); ``reached`` (N,);
-``slot_error`` (N,) m (0 for the leader); ``crashed`` (N,); ``team_closeness`` () the followers'
-mean closeness to their slots (1 - min(error / 5 m, 1)), which the leader's progress reward is
-scaled by, so that it is paid for progress the formation keeps up with (CTDE credit for the pace).
+``slot_error`` (N,) m (0 for the leader); ``crashed`` (N,); ``overspeed`` (N,) m/s the leader flies
+above ``cruise_speed`` (0 for followers): a leader that outruns its followers fails the formation,
+so its training reward charges for it.
 
 Mission slots (90-99): for the leader, route point minus estimated position / 10 m (3) and that
 distance / 10 m; for a follower, slot (from the last heard leader position) minus estimated
@@ -36,7 +36,6 @@ from . import observations as obs
 from .core import EnvParams, EnvState, TaskStep, velocity_action
 
 MISSION_SCALE = 10.0
-CLOSENESS_SCALE = 5.0  # m: a follower this far from its slot has closeness 0
 
 
 @pytree_dataclass
@@ -46,6 +45,7 @@ class FormationParams:
     reach_radius: jax.Array  # m
     success_rms: jax.Array  # m
     settle_s: jax.Array  # s before slot errors count
+    cruise_speed: jax.Array  # m/s the leader should not exceed: a pace its followers can hold
 
 
 @pytree_dataclass
@@ -70,7 +70,7 @@ class Formation:
         "slot_error": "m from a follower to its slot (0 for the leader)",
         "is_leader": "1 for the leader, 0 for followers",
         "in_slot": "1 while a follower is within success_rms of its slot",
-        "team_closeness": "team-wide: the followers' mean closeness to their slots, 1 in the slot falling to 0 at 5 m (1 with no followers)",
+        "overspeed": "m/s by which the leader's ground speed exceeds the formation's cruise_speed (0 for followers)",
         "crashed": "1 on the tick this drone crashed",
     }
     layout: str = "obs_v1"
@@ -79,7 +79,7 @@ class Formation:
     def default_params(self) -> FormationParams:
         f = jnp.float32
         offsets = jnp.array([[0.0, 0.0, 0.0]] + [[-5.0 * k, (-1) ** k * 5.0 * ((k + 1) // 2), 0.0] for k in range(1, self.n_agents)], jnp.float32)
-        return FormationParams(slot_offsets=offsets, area=f(40.0), reach_radius=f(2.0), success_rms=f(2.0), settle_s=f(5.0))
+        return FormationParams(slot_offsets=offsets, area=f(40.0), reach_radius=f(2.0), success_rms=f(2.0), settle_s=f(5.0), cruise_speed=f(5.0))
 
     def spawn(self, key, params: EnvParams):
         tp = params.task
@@ -118,9 +118,6 @@ class Formation:
         new = FormationState(route=task.route, index=index, distance=new_dist, err_sq=err_sq, ticks=ticks, crashed_any=crashed_any)
         n = self.n_agents
         is_leader = jnp.arange(n) == 0
-        followers = params.team_mask & ~is_leader
-        closeness = 1.0 - jnp.minimum(slot_err / CLOSENESS_SCALE, 1.0)
-        team_closeness = jnp.where(jnp.any(followers), jnp.sum(jnp.where(followers, closeness, 0.0)) / jnp.maximum(jnp.sum(followers), 1), 1.0)
         signals = {
             "distance": jnp.where(is_leader, new_dist, slot_err),
             "progress": jnp.where(is_leader, progress, 0.0),
@@ -128,7 +125,7 @@ class Formation:
             "slot_error": slot_err,
             "is_leader": is_leader.astype(jnp.float32),
             "in_slot": (~is_leader & (slot_err < tp.success_rms)).astype(jnp.float32),
-            "team_closeness": team_closeness.astype(jnp.float32),
+            "overspeed": jnp.where(is_leader, jnp.maximum(jnp.linalg.norm(drones.vel[:n], axis=-1) - tp.cruise_speed, 0.0), 0.0),
             "crashed": crashed.astype(jnp.float32),
         }
         return TaskStep(task=new, signals=signals, terminated=crashed_any | finished, success=finished & followers_ok & ~crashed_any)
