@@ -345,11 +345,19 @@ terms:
     applies_to: agent
     unit: points per second in the slot
     description: A follower's closeness to its slot, 1 in it falling to 0 at 5 m.
+  - name: slot_distance
+    category: shaping
+    expression: (1 - is_leader) * min(slot_error, 20)
+    when: per_second
+    weight: -1
+    applies_to: agent
+    unit: points per second per metre from the slot
+    description: A follower's distance from its slot (up to 20 m), so it is pulled back however far it falls behind.
   - name: leader_overspeed
     category: shaping
     expression: overspeed
     when: per_second
-    weight: -1
+    weight: -2
     applies_to: agent
     unit: points per second per m/s over the cruise speed
     description: The formation leader flying faster than its followers can hold their slots.
@@ -460,7 +468,7 @@ terms:
 profiles:
   hover: {hover_hold: 20, crash: -10}
   waypoint: {waypoint_progress: 0.5, waypoint_reached: 10, crash: -10}
-  formation: {waypoint_progress: 0.5, waypoint_reached: 10, formation_slot: 20, leader_overspeed: -1, episode_success: 50, crash: -10}
+  formation: {waypoint_progress: 0.5, waypoint_reached: 10, formation_slot: 20, leader_overspeed: -2, slot_distance: -1, episode_success: 50, crash: -10}
   search: {target_found: 10, false_positive: -20, coverage_progress: 0.2, crash: -10}
   patrol: {patrol_refresh: 1, patrol_gap: -5, crash: -10}
   escort: {escort_station: 1, threat_detected: 5, ied_marked: 5, convoy_hit: -20, crash: -10}
