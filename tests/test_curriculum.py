@@ -106,6 +106,20 @@ def test_gate_fails_on_a_hard_stop_even_at_full_success():
     assert worst.worst_decile_reward == pytest.approx(4.5)
 
 
+def test_gate_rounds_are_judged_one_by_one():
+    from defoneos_mava.curriculum.runner import StageProgress, _gate_due
+    from defoneos_mava.learn.mappo import PPOConfig
+
+    stage = load_curriculum(ROOT / "curricula" / "counter-drone-v1.yaml").stage("s3_formation")  # threshold 0.8: trigger at 0.4
+    config = PPOConfig(num_worlds=64)
+    assert _gate_due(StageProgress(window_episodes=63, window_successes=63), stage, config) is False  # the round is filling
+    assert _gate_due(StageProgress(window_episodes=64, window_successes=26), stage, config) is True
+    # A full round below the trigger: None, so the runner starts the next round afresh instead of
+    # letting early failures outweigh a policy that now succeeds.
+    assert _gate_due(StageProgress(window_episodes=9000, window_successes=900), stage, config) is None
+    assert _gate_due(StageProgress(window_episodes=100, window_successes=50, attempts=1), stage, config) is False  # rounds double
+
+
 # -- runs -------------------------------------------------------------------------------------------
 
 

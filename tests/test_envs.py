@@ -154,6 +154,22 @@ def test_batched_auto_reset_equals_vmapped_auto_reset_bit_for_bit(env_id):
     assert 0 in ended and max(ended) >= 2, ended  # ticks with no reset and with several
 
 
+def test_formation_charges_a_leader_that_outruns_its_follower():
+    # The leader at full speed pulls away: its overspeed signal and the follower's slot error
+    # grow, and the formation profile's reward falls below that of a leader holding still.
+    env, params = make("formation-v0")
+    state = env.reset(jax.random.PRNGKey(0), params)
+    step = jax.jit(env.step)
+    dash, hold = state, state
+    for _ in range(40):
+        dash = step(dash, jnp.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))
+        hold = step(hold, jnp.zeros((2, 4)))
+    assert float(dash.signals["overspeed"][0]) > 5.0 and float(dash.signals["overspeed"][1]) == 0.0
+    assert float(hold.signals["overspeed"][0]) == 0.0
+    assert float(dash.signals["slot_error"][1]) > 10.0 > float(hold.signals["slot_error"][1])
+    assert float(dash.reward[0]) < 0.0 and float(dash.reward[1]) < float(hold.reward[1])
+
+
 @pytest.mark.slow  # heavy; its lighter siblings stay in the default run
 def test_one_world_equals_the_same_world_in_a_batch():
     env, params = make("formation-v0")

@@ -298,11 +298,14 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
                 _selfplay_bookkeeping(ctx, index, prog, pool, metrics, state, config)
                 state = learner.place(replace(state, opponents=pool.stacked(prog.opponents)))
             bar.update(task, completed=min(prog.episodes, prog.budget), updates=int(state.updates), rate=f"{learner.agent_steps_per_chunk() / seconds:.3g}", success=f"{success:.2f}")
-            if _gate_due(prog, stage, config):
+            due = _gate_due(prog, stage, config)
+            if due:
                 gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
                 if gate.passed:
                     prog.stopped_by = "gate"
                     break
+            elif due is None:  # a full round below the trigger: the next round is judged on its own
+                prog.window_episodes = prog.window_successes = 0
             if prog.chunk % every == 0:
                 _save_in_stage(ctx, index, learner, state, pool, prog, note)
 
@@ -336,15 +339,21 @@ def _out_of_time(prog: StageProgress, opts: RunOptions) -> bool:
 
 
 # The deterministic policy the gate flies usually does better than the stochastic one that
-# trains, so the gate is tried once the training success rate reaches half the threshold, over
-# at least one round of episodes (one per world) since the last attempt; each failed attempt
-# doubles the round (up to 8), so evaluation stays a small share of the time.
+# trains, so the gate is tried once the training success rate reaches half the threshold over a
+# round of episodes (one per world; each failed attempt doubles the round, up to 8, so
+# evaluation stays a small share of the time). Rounds are judged one by one, not cumulatively.
 GATE_TRIGGER = 0.5
 
 
-def _gate_due(prog: StageProgress, stage: Stage, config: PPOConfig) -> bool:
+def _gate_due(prog: StageProgress, stage: Stage, config: PPOConfig) -> bool | None:
+    """True when the round of training episodes since the last attempt (or the last round) is
+    full and met the trigger; None when it is full and did not, so that the next round is
+    judged on its own episodes (a stage that learns late is not held back by its early
+    failures); False while the round is filling."""
     window = config.num_worlds * 2 ** min(prog.attempts, 3)
-    return prog.window_episodes >= window and prog.window_successes >= GATE_TRIGGER * stage.success_threshold * prog.window_episodes
+    if prog.window_episodes < window:
+        return False
+    return True if prog.window_successes >= GATE_TRIGGER * stage.success_threshold * prog.window_episodes else None
 
 
 def gate_key(seed: int, stage_index: int, attempt: int) -> jax.Array:
