@@ -465,6 +465,8 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
         raise UserError(f"stage {stage.id}'s actor_hidden differs from {stage.init_from}'s, so its actor cannot start from it", file=ctx.options.curriculum, field="overrides.learner.actor_hidden")
     widened = old_in < learner.actor_input_size
     actor = jax.tree_util.tree_map(jnp.asarray, nets.widen_inputs(actor, learner.actor_input_size))
+    if learner.config.restart_exploration:
+        actor = {**actor, "log_std": state.actor["log_std"]}  # the fresh state's: init_log_std
     same_critic = jax.tree_util.tree_structure(prev["critic"]) == jax.tree_util.tree_structure(state.critic) and all(
         a.shape == b.shape for a, b in zip(jax.tree_util.tree_leaves(prev["critic"]), jax.tree_util.tree_leaves(state.critic))
     )
@@ -473,6 +475,7 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
     origin = "" if path.parent.parent == ctx.options.output else f" (from {path.parent.parent})"
     note = f"Started from {stage.init_from}'s actor{origin}" + (f" (first layer widened from {old_in} to {learner.actor_input_size} inputs with zero weights)" if widened else "")
     note += " and critic." if same_critic else "; fresh critic (its input, the global state, changed size)."
+    note += " Exploration noise restarted at init_log_std." if learner.config.restart_exploration else ""
     note += "" if prev["passed"] else f" {stage.init_from} had not passed its gate."
     return state, note
 

@@ -56,6 +56,10 @@ class PPOConfig(pydantic.BaseModel):
     actor_hidden: tuple[int, ...] = (128, 128)
     critic_hidden: tuple[int, ...] = (256, 256)
     init_log_std: float = -0.5
+    # A stage that starts from another keeps its actor's weights but, by default, restarts the
+    # exploration noise at init_log_std: the previous stage may have shrunk it to what its own
+    # task needed, too little to explore a new one.
+    restart_exploration: bool = True
     value_norm: bool = True
     reward_scale: float = pydantic.Field(1.0, gt=0)
     opponent_pool: int = pydantic.Field(4, ge=1)  # snapshots played at once in self-play
