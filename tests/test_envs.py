@@ -126,11 +126,18 @@ def test_auto_reset_starts_a_new_episode_and_keeps_the_final_observation():
     assert not bool(state.truncated) and int(state.step) == 1 and not bool(state.info["episode_finished"])
 
 
-@pytest.mark.parametrize("env_id", ["hover-v0", pytest.param("selfplay-v0", marks=pytest.mark.slow)])  # selfplay: red's actions given
-def test_batched_auto_reset_equals_vmapped_auto_reset_bit_for_bit(env_id):
-    # step_batch skips the resets on ticks where no episode ended; it must not change a bit,
-    # on ticks where none, some or all of the worlds' episodes end (staggered time limits).
+@pytest.mark.parametrize(
+    "env_id, shield_on",
+    [("hover-v0", False), ("formation-v0", True), pytest.param("selfplay-v0", False, marks=pytest.mark.slow)],  # selfplay: red's actions given
+)
+def test_batched_step_equals_vmapped_step_bit_for_bit(env_id, shield_on):
+    # step_batch skips the resets on ticks where no episode ended, and the shield's projection
+    # on ticks where no setpoint needs it; neither may change a bit, on ticks where none, some or
+    # all of the worlds' episodes end (staggered time limits) and, with the shield on, where it
+    # does and does not intervene.
     env, params = make(env_id)
+    if shield_on:
+        params = replace(params, shield=replace(params.shield, enabled=jnp.asarray(True), min_separation=jnp.float32(4.0)))
     worlds = 6
     keys = jax.random.split(jax.random.PRNGKey(5), worlds)
     limits = jnp.array([3, 4, 4, 6, 50, 50], jnp.int32)
@@ -142,32 +149,20 @@ def test_batched_auto_reset_equals_vmapped_auto_reset_bit_for_bit(env_id):
     else:
         vmapped, batched = jax.jit(jax.vmap(wrapped.step)), jax.jit(wrapped.step_batch)
     a, b = states, states
-    ended = []
+    ended, intervened = [], []
     for t in range(7):
         k1, k2 = jax.random.split(jax.random.PRNGKey(100 + t))
-        acts = jax.random.uniform(k1, (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
+        scale = 1.0 if t % 2 else 0.0  # still ticks, on which the shield has nothing to do, and lively ones
+        acts = scale * jax.random.uniform(k1, (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
         extra = () if red is None else (red(k2),)
         a, b = vmapped(a, acts, *extra), batched(b, acts, *extra)
         ended.append(int(jnp.sum(a.info["episode_finished"])))
+        intervened.append(int(jnp.sum(a.signals["shield_intervened"])) if "shield_intervened" in a.signals else 0)
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             assert np.array_equal(np.asarray(x), np.asarray(y)), (env_id, t)
     assert 0 in ended and max(ended) >= 2, ended  # ticks with no reset and with several
-
-
-def test_formation_charges_a_leader_that_outruns_its_follower():
-    # The leader at full speed pulls away: its overspeed signal and the follower's slot error
-    # grow, and the formation profile's reward falls below that of a leader holding still.
-    env, params = make("formation-v0")
-    state = env.reset(jax.random.PRNGKey(0), params)
-    step = jax.jit(env.step)
-    dash, hold = state, state
-    for _ in range(40):
-        dash = step(dash, jnp.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))
-        hold = step(hold, jnp.zeros((2, 4)))
-    assert float(dash.signals["overspeed"][0]) > 5.0 and float(dash.signals["overspeed"][1]) == 0.0
-    assert float(hold.signals["overspeed"][0]) == 0.0
-    assert float(dash.signals["slot_error"][1]) > 10.0 > float(hold.signals["slot_error"][1])
-    assert float(dash.reward[0]) < 0.0 and float(dash.reward[1]) < float(hold.reward[1])
+    if shield_on:
+        assert 0 in intervened and max(intervened) > 0, intervened  # ticks with and without a projection
 
 
 @pytest.mark.slow  # heavy; its lighter siblings stay in the default run

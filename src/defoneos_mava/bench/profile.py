@@ -1,6 +1,7 @@
-"""Where an env step's time goes: the step timed whole and in its parts (the physics tick alone,
-the safety filter, everything after physics, the reset that auto-reset runs), each part as its
-own jitted, vmapped call on the same worlds, with XLA's count of its kernels, FLOPs and bytes.
+"""Where an env step's time goes: the step timed whole (vmapped, and as ``step_batch``, which
+training uses) and in its parts (the physics tick alone, the safety filter, everything after
+physics, the reset that auto-reset runs), each part as its own jitted, vmapped call on the same
+worlds, with XLA's count of its kernels, FLOPs and bytes.
 
 A part timed alone is not exactly its share of the fused step (XLA fuses across the seams), but
 the parts say which piece to work on, and the kernel count says whether a piece is bound by
@@ -81,6 +82,7 @@ def measure(env_id: str, worlds: int, repeats: int) -> dict[str, Any]:
     drones = jax.jit(jax.vmap(physics))(state.sim_params, state.sim, cmd, keys)
     parts = {
         "step": (lambda s, a: jax.vmap(env.step)(s, a), (state, actions)),
+        "step_batch": (env.step_batch, (state, actions)),  # what training runs: the shield's sweeps only where needed
         "physics": (jax.vmap(physics), (state.sim_params, state.sim, cmd, keys)),
         "shield": (lambda s, c: jax.vmap(env.shield)(s, c[:, :n]), (state, cmd)),
         "after_physics": (lambda s, d: jax.vmap(lambda st, dr: env.advance(st, dr))(s, d), (state, drones)),

@@ -318,19 +318,35 @@ class SwarmEnv:
     def step(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
         """One tick. ``actions`` (N, 4) fly blue; red flies ``adversary_actions`` (M, 4) when
         given, else the task's scripted adversary policy."""
-        params = state.params
-        key, k_sim, k_sense, k_comms, k_task, k_jam = jax.random.split(state.key, 6)
+        command = self._commands(state, actions, adversary_actions)
+        return self._fly(state, command, self.shield(state, command[: self.n_agents]))
+
+    def step_batch(self, states: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
+        """``step`` over a batch of worlds (the leading axis), equal to ``vmap(step)`` bit for
+        bit. Under ``vmap`` the safety filter's projection (sequential sweeps over every
+        constraint) runs for every drone on every tick, even where the shield is off or every
+        setpoint already meets its constraints; here it runs only on ticks where some drone of
+        some world needs it."""
+        command = jax.vmap(self._commands)(states, actions, adversary_actions)
+        blue = command[:, : self.n_agents]
+        needed = jax.vmap(lambda s, c: self._shield_call(safety.needs_projection, s, c))(states, blue)
+        shielded = jax.lax.cond(jnp.any(needed), lambda c: jax.vmap(self.shield)(states, c), safety.unfiltered, blue)
+        return jax.vmap(self._fly)(states, command, shielded)
+
+    def _commands(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None) -> jax.Array:
+        """(N + M, 4) this tick's velocity setpoints in m/s, red's included, before the shield."""
         if self.n_adversaries:
             red = self.task.adversary_policy(state) if adversary_actions is None else adversary_actions
             actions = jnp.concatenate([actions, red], axis=0)
-        flying = self._fly_mask(params) & ~state.sim.crashed
+        flying = self._fly_mask(state.params) & ~state.sim.crashed
         actions = jnp.where(flying[:, None], jnp.clip(actions, -1.0, 1.0), 0.0)
-        command = actions * jnp.asarray(VELOCITY_BOUNDS)
-        n = self.n_agents
-        shielded = self.shield(state, command[:n])
-        command = command.at[:n].set(shielded.setpoint)
-        step_fn = sim.make_step(self.sim_config)
-        drones = step_fn(state.sim_params, state.sim, command, k_sim)
+        return actions * jnp.asarray(VELOCITY_BOUNDS)
+
+    def _fly(self, state: EnvState, command: jax.Array, shielded: safety.ShieldResult) -> EnvState:
+        """The physics tick on the shielded setpoints, then everything after it (``advance``)."""
+        key, k_sim, k_sense, k_comms, k_task, k_jam = jax.random.split(state.key, 6)
+        command = command.at[: self.n_agents].set(shielded.setpoint)
+        drones = sim.make_step(self.sim_config)(state.sim_params, state.sim, command, k_sim)
         return self.advance(state, drones, (key, k_sense, k_comms, k_task, k_jam), shielded)
 
     def advance(self, state: EnvState, drones: DroneState, keys: tuple[jax.Array, ...] | None = None, shielded: safety.ShieldResult | None = None) -> EnvState:
@@ -431,11 +447,13 @@ class SwarmEnv:
         """Blue's velocity setpoints (N, 4) in m/s through the safety filter, from ``state``. It
         sits where PX4 receives the setpoint (red is the opponent, not ours to filter); ``step``
         calls it, and so does the MAVLink adapter before it sends a setpoint."""
+        return self._shield_call(safety.filter_setpoints, state, setpoints)
+
+    def _shield_call(self, fn, state: EnvState, setpoints: jax.Array):
+        """``fn`` (the filter, or its check) on blue's state and ``setpoints``."""
         n = self.n_agents
         flying = (self._fly_mask(state.params) & ~state.sim.crashed)[:n]
-        return safety.filter_setpoints(
-            state.params.shield, state.params.airspace, self.keep_out(state.params, state.task), state.sim.pos[:n], state.sim.vel[:n], flying, setpoints
-        )
+        return fn(state.params.shield, state.params.airspace, self.keep_out(state.params, state.task), state.sim.pos[:n], state.sim.vel[:n], flying, setpoints)
 
     def keep_out(self, params: EnvParams, task: Any) -> jax.Array:
         """(Z, 3) the family's civilian zones (centre N, E, radius), (0, 3) when it has none."""
@@ -626,12 +644,10 @@ class AutoReset:
 
     def step_batch(self, states: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
         """``step`` over a batch of worlds (the leading axis), equal to ``vmap(step)`` bit for
-        bit. Under ``vmap`` the reset is computed for every world on every tick and then
-        discarded where no episode ended; here it runs only on the ticks where some world's
-        episode ended, which most ticks are not (a reset costs as many kernels as the rest of
-        a step on a GPU)."""
-        step = jax.vmap(self.env.step) if adversary_actions is not None else jax.vmap(lambda s, a: self.env.step(s, a))
-        nxt = step(states, actions, adversary_actions) if adversary_actions is not None else step(states, actions)
+        bit, on ``SwarmEnv.step_batch``. Under ``vmap`` the reset is computed for every world on
+        every tick and then discarded where no episode ended; here it runs only on the ticks
+        where some world's episode ended, which most ticks are not."""
+        nxt = self.env.step_batch(states, actions, adversary_actions)
         over = nxt.done | nxt.truncated
 
         def with_resets(n: EnvState) -> EnvState:

@@ -231,9 +231,7 @@ def filter_setpoints(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, p
     keep_out = jnp.asarray(keep_out, jnp.float32).reshape(-1, 3)
 
     def one(index, own, own_vel, u_ref):
-        c = drone_constraints(index, own, own_vel, pos, vel, flying, airspace, keep_out, p)
-        bound = velocity_corrected(c, p)
-        passes = jnp.all(c.normal @ u_ref <= bound) & jnp.all(jnp.abs(u_ref) <= box)
+        c, bound, passes = _checked(p, airspace, keep_out, pos, vel, flying, index, own, own_vel, u_ref)
         x, residual = project(u_ref, c.normal, bound, box)
         infeasible = residual > FEASIBLE_TOL
         safe = jnp.where(infeasible & p.fallback_hover, 0.0, x)
@@ -247,6 +245,31 @@ def filter_setpoints(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, p
     changed, fallback = changed & on, fallback & on
     out = jnp.concatenate([command, setpoint[:, 3:]], -1)
     return ShieldResult(setpoint=out, intervened=changed, correction=jnp.linalg.norm(command - u_ref, axis=-1), fallback=fallback)
+
+
+def _checked(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, pos: jax.Array, vel: jax.Array, flying: jax.Array, index, own, own_vel, u_ref) -> tuple[Constraints, jax.Array, jax.Array]:
+    """Drone ``index``'s constraints, their velocity-corrected bounds, and whether its requested
+    velocity ``u_ref`` (3,) already meets them all (and the box)."""
+    box = jnp.asarray(VELOCITY_BOUNDS[:3], jnp.float32)
+    c = drone_constraints(index, own, own_vel, pos, vel, flying, airspace, keep_out, p)
+    bound = velocity_corrected(c, p)
+    return c, bound, jnp.all(c.normal @ u_ref <= bound) & jnp.all(jnp.abs(u_ref) <= box)
+
+
+def needs_projection(p: ShieldParams, airspace: Airspace, keep_out: jax.Array, pos: jax.Array, vel: jax.Array, flying: jax.Array, setpoint: jax.Array) -> jax.Array:
+    """(N,) bool: the drones whose setpoint ``filter_setpoints`` would change (the shield on, the
+    drone flying, a constraint or the box broken). Where none would, its result is
+    ``unfiltered(setpoint)`` exactly, without the projection's sweeps, the filter's costly part."""
+    keep_out = jnp.asarray(keep_out, jnp.float32).reshape(-1, 3)
+    check = lambda i, own, own_vel, u: _checked(p, airspace, keep_out, pos, vel, flying, i, own, own_vel, u)[2]
+    passes = jax.vmap(check)(jnp.arange(pos.shape[0]), pos, vel, setpoint[:, :3])
+    return p.enabled & flying & ~passes
+
+
+def unfiltered(setpoint: jax.Array) -> ShieldResult:
+    """What the filter returns when it changes no setpoint."""
+    shape = setpoint.shape[:-1]
+    return ShieldResult(setpoint=setpoint, intervened=jnp.zeros(shape, bool), correction=jnp.zeros(shape, setpoint.dtype), fallback=jnp.zeros(shape, bool))
 
 
 def capture_permitted(p: ShieldParams, lawful: jax.Array) -> jax.Array:
