@@ -8,13 +8,12 @@ vmapped reset alone (zero actions, 20 steps per jitted call, median of 3).
 The second argument is drones in flight; worlds = drones // drones per world.
 """
 
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 
+from defoneos_mava.bench.common import time_call
 from defoneos_mava.envs.core import AutoReset
 from defoneos_mava.envs.registry import make
 
@@ -23,13 +22,7 @@ STEPS = 20
 
 def per_step_s(fn, state) -> float:
     compiled = jax.jit(lambda s: jax.lax.scan(lambda c, _: (fn(c), None), s, None, length=STEPS)[0]).lower(state).compile()
-    jax.block_until_ready(compiled(state))
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(state))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) / STEPS
+    return time_call(lambda: compiled(state), 3)[0] / STEPS
 
 
 def main(ids: str, drones: int) -> None:

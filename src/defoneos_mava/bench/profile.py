@@ -14,11 +14,9 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from ..sim import simulator as sim
 from ..envs.registry import make
-from ..sim.controller import VELOCITY_BOUNDS
 
 # Opcodes in an optimised HLO module that launch no kernel of their own.
 _NO_KERNEL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id", "replica-id"}
@@ -71,13 +69,7 @@ def measure(env_id: str, worlds: int, repeats: int) -> dict[str, Any]:
     n = env.n_agents
     physics = sim.make_step(env.sim_config)
 
-    def commands(s, a):
-        # What ``step`` hands the physics: red's scripted actions beside blue's, in m/s.
-        if env.n_adversaries:
-            a = jnp.concatenate([a, jax.vmap(env.task.adversary_policy)(s)], axis=1)
-        return jnp.clip(a, -1.0, 1.0) * jnp.asarray(VELOCITY_BOUNDS)
-
-    cmd = jax.jit(commands)(state, actions)
+    cmd = jax.jit(jax.vmap(env.commands))(state, actions)  # what ``step`` hands the shield and the physics
     keys = jax.random.split(jax.random.PRNGKey(2), worlds)
     drones = jax.jit(jax.vmap(physics))(state.sim_params, state.sim, cmd, keys)
     parts = {

@@ -456,7 +456,7 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
     observation grew; the critic (and its value normalisation) only if its input is unchanged."""
     if stage.init_from is None:
         return state, "Started from freshly initialised networks."
-    path, prev = distributed.from_writer(lambda: _read_init_from(ctx, stage))
+    path, prev, prev_passed = distributed.from_writer(lambda: _read_init_from(ctx, stage))
     actor = prev["actor"]
     old_in = nets.input_size(actor)
     if old_in > learner.actor_input_size:
@@ -476,12 +476,13 @@ def _start_from(ctx: RunContext, learner: Learner, state: LearnerState, stage: S
     note = f"Started from {stage.init_from}'s actor{origin}" + (f" (first layer widened from {old_in} to {learner.actor_input_size} inputs with zero weights)" if widened else "")
     note += " and critic." if same_critic else "; fresh critic (its input, the global state, changed size)."
     note += " Exploration noise restarted at init_log_std." if learner.config.restart_exploration else ""
-    note += "" if prev["passed"] else f" {stage.init_from} had not passed its gate."
+    note += "" if prev_passed else f" {stage.init_from} had not passed its gate."
     return state, note
 
 
-def _read_init_from(ctx: RunContext, stage: Stage) -> tuple[Path, dict]:
-    """The ``init_from`` stage's file (this run's, else ``--from-run``'s) and its networks."""
+def _read_init_from(ctx: RunContext, stage: Stage) -> tuple[Path, dict, bool]:
+    """The ``init_from`` stage's file (this run's, else ``--from-run``'s), its networks, and
+    whether that stage passed its gate."""
     folders = [ctx.options.output] + ([ctx.options.from_run] if ctx.options.from_run else [])
     candidates = [f / "stages" / f"{stage.init_from}.npz" for f in folders]
     path = next((p for p in candidates if p.exists()), None)
@@ -492,7 +493,7 @@ def _read_init_from(ctx: RunContext, stage: Stage) -> tuple[Path, dict]:
             fix=f"run {stage.init_from} first (add it to --stages), or name a run that finished it with --from-run",
         )
     prev, doc = ckpt.load(path, stage_file_template(path))
-    return path, {**prev, "passed": bool((doc.get("gate") or {}).get("passed", True))}
+    return path, prev, bool((doc.get("gate") or {}).get("passed", True))
 
 
 def stage_file_template(path: Path) -> dict:

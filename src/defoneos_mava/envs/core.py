@@ -318,7 +318,7 @@ class SwarmEnv:
     def step(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
         """One tick. ``actions`` (N, 4) fly blue; red flies ``adversary_actions`` (M, 4) when
         given, else the task's scripted adversary policy."""
-        command = self._commands(state, actions, adversary_actions)
+        command = self.commands(state, actions, adversary_actions)
         return self._fly(state, command, self.shield(state, command[: self.n_agents]))
 
     def step_batch(self, states: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> EnvState:
@@ -327,14 +327,15 @@ class SwarmEnv:
         constraint) runs for every drone on every tick, even where the shield is off or every
         setpoint already meets its constraints; here it runs only on ticks where some drone of
         some world needs it."""
-        command = jax.vmap(self._commands)(states, actions, adversary_actions)
+        command = jax.vmap(self.commands)(states, actions, adversary_actions)
         blue = command[:, : self.n_agents]
         needed = jax.vmap(lambda s, c: self._shield_call(safety.needs_projection, s, c))(states, blue)
         shielded = jax.lax.cond(jnp.any(needed), lambda c: jax.vmap(self.shield)(states, c), safety.unfiltered, blue)
         return jax.vmap(self._fly)(states, command, shielded)
 
-    def _commands(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None) -> jax.Array:
-        """(N + M, 4) this tick's velocity setpoints in m/s, red's included, before the shield."""
+    def commands(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> jax.Array:
+        """(N + M, 4) this tick's velocity setpoints in m/s, red's included (its scripted policy's
+        unless ``adversary_actions`` are given), before the shield."""
         if self.n_adversaries:
             red = self.task.adversary_policy(state) if adversary_actions is None else adversary_actions
             actions = jnp.concatenate([actions, red], axis=0)
