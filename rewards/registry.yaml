@@ -328,7 +328,9 @@ terms:
     weight: 0.5
     applies_to: agent
     unit: points per metre
-    description: Metres closed on the current waypoint (the leader's route point in formation).
+    description: >-
+      Metres closed on the current waypoint (the leader's route point in formation, the drone's
+      next sweep point of the planner's lawnmower in search).
   - name: waypoint_reached
     category: shaping
     expression: reached
@@ -336,7 +338,7 @@ terms:
     weight: 10
     applies_to: agent
     unit: points per waypoint
-    description: A waypoint reached.
+    description: A waypoint reached (a sweep point of the lawnmower plan, in search).
   - name: formation_slot
     category: shaping
     expression: (1 - is_leader) * (1 - min(slot_error / 5, 1))
@@ -369,6 +371,16 @@ terms:
     applies_to: agent
     unit: points per episode
     description: The episode met its family's success predicate (every drone of the team receives it).
+  - name: identification_altitude
+    category: shaping
+    expression: misidentifying
+    when: per_second
+    weight: -3
+    applies_to: agent
+    unit: points per second
+    description: >-
+      Time spent sensing from above the identification altitude, where a decoy can be declared
+      a target (a false positive).
   - name: coverage_progress
     category: shaping
     expression: new_coverage
@@ -469,7 +481,7 @@ profiles:
   hover: {hover_hold: 20, crash: -10}
   waypoint: {waypoint_progress: 0.5, waypoint_reached: 10, crash: -10}
   formation: {waypoint_progress: 0.5, waypoint_reached: 10, formation_slot: 20, leader_overspeed: -2, slot_distance: -1, episode_success: 50, crash: -10}
-  search: {target_found: 10, false_positive: -20, coverage_progress: 0.2, crash: -10}
+  search: {target_found: 10, false_positive: -20, coverage_progress: 0.2, waypoint_progress: 0.5, waypoint_reached: 10, identification_altitude: -3, episode_success: 50, crash: -10}
   patrol: {patrol_refresh: 1, patrol_gap: -5, crash: -10}
   escort: {escort_station: 1, threat_detected: 5, ied_marked: 5, convoy_hit: -20, crash: -10}
   intercept: {intercept_rogue: 10, civilian_casualty: -50, missed_intercept: -20, crash: -10, hostile_approach: -0.001}

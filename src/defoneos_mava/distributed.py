@@ -192,3 +192,12 @@ def from_writer(read: Callable[[], T]) -> T:
     if isinstance(received, _Failed):
         raise received.error
     return received
+
+
+def peak_device_memory_bytes() -> int | None:
+    """The most memory any local accelerator has held since the process started (XLA's
+    allocator statistics); None where the backend keeps none (the CPU)."""
+    import jax
+
+    peaks = [int(stats.get("peak_bytes_in_use", 0)) for device in jax.local_devices() if (stats := device.memory_stats())]
+    return max(peaks) if peaks else None

@@ -10,6 +10,7 @@ import os
 import sys
 from pathlib import Path
 
+from ..distributed import peak_device_memory_bytes
 from ..errors import UserError, exit_on_user_error
 
 
@@ -118,7 +119,7 @@ def run_physics(args: argparse.Namespace) -> dict:
 
 def _write_physics(args: argparse.Namespace, rows: list[dict]) -> dict:
     """The physics result so far, with the MJX-to-JAX ratios at matched sizes, written out."""
-    from .common import environment_record, git_commit, machine_name, peak_memory_bytes
+    from .common import environment_record, git_commit, machine_name
 
     ratios = []
     for r in rows:
@@ -133,7 +134,7 @@ def _write_physics(args: argparse.Namespace, rows: list[dict]) -> dict:
         "machine": args.machine or machine_name(),
         "commit": git_commit(Path.cwd()),
         "environment": environment_record(),
-        "peak_memory_bytes": peak_memory_bytes(),
+        "peak_memory_bytes": peak_device_memory_bytes(),
         "rows": rows,
         "over_mjx": ratios,
     }

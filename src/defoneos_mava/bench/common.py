@@ -60,11 +60,6 @@ def environment_record() -> dict[str, Any]:
     }
 
 
-def peak_memory_bytes() -> int | None:
-    stats = jax.devices()[0].memory_stats()
-    return None if not stats else int(stats.get("peak_bytes_in_use", 0))
-
-
 def time_call(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
     """Median wall time of ``fn()`` after one warm-up call, blocking until results are ready."""
     jax.block_until_ready(fn())

@@ -9,6 +9,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from ..distributed import peak_device_memory_bytes
 from ..envs.core import AutoReset
 from ..envs.registry import make
 
@@ -22,7 +23,7 @@ def world_counts(env_id: str, worlds: list[int], total: list[int] | None) -> lis
 
 
 def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any]:
-    from .common import peak_memory_bytes, time_call
+    from .common import time_call
 
     env, params = make(env_id)
     wrapped = AutoReset(env)
@@ -57,5 +58,5 @@ def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any
         "drone_ticks_per_s": worlds * env.n_drones * ticks / median,  # red drones fly in the same physics
         "episodes_finished": int(finished.sum()),
         "finite": bool(jnp.all(jnp.isfinite(final.obs.agents_view))),
-        "process_peak_memory_bytes": peak_memory_bytes(),
+        "process_peak_memory_bytes": peak_device_memory_bytes(),
     }

@@ -13,6 +13,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from ..distributed import peak_device_memory_bytes
 from ..sim import simulator as sim
 
 
@@ -40,7 +41,7 @@ def build_run(backend: str, airframe: str, drones: int, worlds: int, ticks: int,
 def measure(
     backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, repeats: int, block: int = 128
 ) -> dict[str, Any]:
-    from .common import peak_memory_bytes, time_call
+    from .common import time_call
 
     run, state0 = build_run(backend, airframe, drones, worlds, ticks, substeps, unroll, block)
     t0 = time.perf_counter()
@@ -67,5 +68,5 @@ def measure(
         "drone_ticks_per_s": drones * worlds * ticks / median,
         "finite": finite,
         "crashed": crashed,
-        "process_peak_memory_bytes": peak_memory_bytes(),
+        "process_peak_memory_bytes": peak_device_memory_bytes(),
     }

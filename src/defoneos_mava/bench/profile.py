@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 
+from ..distributed import peak_device_memory_bytes
 from ..sim import simulator as sim
 from ..envs.registry import make
 
@@ -61,8 +62,6 @@ def _timed(fn, args: tuple, repeats: int) -> dict[str, Any]:
 
 
 def measure(env_id: str, worlds: int, repeats: int) -> dict[str, Any]:
-    from .common import peak_memory_bytes
-
     env, params = make(env_id)
     state = jax.jit(jax.vmap(lambda k: env.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
@@ -90,5 +89,5 @@ def measure(env_id: str, worlds: int, repeats: int) -> dict[str, Any]:
         "parts": rows,
         "share_of_step": {k: v["median_ms"] / step_ms for k, v in rows.items() if k != "step"},
         "drone_ticks_per_s": worlds * env.n_drones / (step_ms * 1e-3),
-        "process_peak_memory_bytes": peak_memory_bytes(),
+        "process_peak_memory_bytes": peak_device_memory_bytes(),
     }

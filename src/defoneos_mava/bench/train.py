@@ -9,12 +9,13 @@ from typing import Any
 
 import jax
 
+from ..distributed import peak_device_memory_bytes
 from ..envs.registry import make
 from ..learn.mappo import PPOConfig, make_learner
 
 
 def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeats: int, epochs: int = 4) -> dict[str, Any]:
-    from .common import peak_memory_bytes, time_call
+    from .common import time_call
 
     env, params = make(env_id)
     config = PPOConfig(num_worlds=worlds, rollout_len=rollout_len, updates_per_chunk=1, epochs=epochs, minibatches=minibatches)
@@ -48,5 +49,5 @@ def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeat
         "agent_steps_per_s": steps / median,
         "drone_ticks_per_s": steps / env.n_agents * env.n_drones / median,
         "finite": bool(metrics["finite"]),
-        "process_peak_memory_bytes": peak_memory_bytes(),
+        "process_peak_memory_bytes": peak_device_memory_bytes(),
     }

@@ -320,15 +320,8 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
         "threshold": stage.success_threshold, "gate": dataclasses.asdict(gate), "gate_summary": gate.summary(),
         "attempts": prog.attempts, "stopped_by": prog.stopped_by, "note": note, "audit_records": audit.records,
         "learner": config.model_dump(mode="json"), "elo": pool.document() if pool is not None else None,
-        "peak_device_memory_bytes": _peak_device_memory(),
+        "peak_device_memory_bytes": distributed.peak_device_memory_bytes(),
     }
-
-
-def _peak_device_memory() -> int | None:
-    """The most memory any local accelerator has held since the process started (XLA's
-    allocator statistics); None where the backend keeps none (the CPU)."""
-    peaks = [int(stats.get("peak_bytes_in_use", 0)) for d in jax.local_devices() if (stats := d.memory_stats())]
-    return max(peaks) if peaks else None
 
 
 # -- pieces of the stage loop -------------------------------------------------------------------

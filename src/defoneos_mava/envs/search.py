@@ -12,13 +12,17 @@ target of the new area is found.
 
 Per-step signals: ``found`` (N,) targets this drone confirmed this tick; ``false_positive``
 (N,) decoys it declared this tick; ``new_coverage`` (N,) cells it covered first this tick;
-``crashed`` (N,); ``retasked`` () 1 on the tick of the re-tasking.
+``progress`` (N,) m it closed horizontally on its next sweep point this tick (0 on the tick it reaches one,
+and on the re-tasking tick, when the point changes); ``reached`` (N,) 1 on the tick it reaches
+a sweep point and moves on to the next (the last point of its plan holds it and never counts); ``misidentifying`` (N,) 1 while it senses
+from above ``identify_alt``, where a decoy can pass for a target; ``crashed`` (N,); ``retasked`` () 1 on
+the tick of the re-tasking.
 
 Mission slots (90-99): the drone's next sweep point (from a lawnmower plan over its strip of the
 area) minus its estimated position / 100 m (3); area centre minus estimated position, N and E /
 100 m (2); coverage fraction; fraction of targets found; 1 after the re-tasking; false positives
-so far over the number of decoys; altitude minus the search altitude / 10 m (true altitude: a
-barometer).
+so far over the number of decoys; the search altitude minus the altitude / 10 m (positive below
+it; true altitude: a barometer).
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ class SearchParams:
     confirm_ticks: jax.Array  # ticks of dwell that confirm a detection
     retask_s: jax.Array  # s
     retask_offset: jax.Array  # (2,) m, N and E shift of the new area's centre
-    reach_radius: jax.Array  # m, sweep point reached
+    reach_radius: jax.Array  # m, sweep point reached (horizontally)
 
 
 @pytree_dataclass
@@ -60,6 +64,7 @@ class SearchState:
     covered: jax.Array  # (G, G) bool
     sweep: jax.Array  # (N, L, 3) lawnmower points
     sweep_index: jax.Array  # (N,) int32
+    sweep_distance: jax.Array  # (N,) m from the drone to its next sweep point, horizontally
     false_positives: jax.Array  # () int32
     retasked: jax.Array  # () bool
     key: jax.Array  # for the re-tasking draw
@@ -80,6 +85,9 @@ class Search:
         "new_coverage": "cells this drone covered first this tick",
         "new_area_km2": "km^2 this drone covered first this tick",
         "revisit": "1 while this drone sweeps a cell already covered",
+        "progress": "m this drone closed on its next sweep point this tick",
+        "reached": "1 on the tick this drone reached a sweep point and moved on to its next",
+        "misidentifying": "1 while this drone senses from above identify_alt, where a decoy can pass for a target",
         "crashed": "1 on the tick this drone crashed",
         "retasked": "1 on the tick of the re-tasking (team)",
     }
@@ -120,12 +128,13 @@ class Search:
         targets, decoys = self._draw_area(k_area, tp, centre)
         n = self.n_agents
         start = jnp.stack([jnp.full((n,), -tp.area / 2 - 5.0), (jnp.arange(n) - (n - 1) / 2) * 6.0, jnp.full((n,), -tp.search_alt)], -1)
+        sweep = self._plan(tp, centre)
         state = SearchState(
             centre=centre, targets=targets, decoys=decoys,
             found=jnp.zeros(self.n_targets, bool), declared=jnp.zeros(self.n_decoys, bool),
             dwell=jnp.zeros((n, self.n_targets), jnp.int32), decoy_dwell=jnp.zeros((n, self.n_decoys), jnp.int32),
-            covered=jnp.zeros((self.grid, self.grid), bool), sweep=self._plan(tp, centre), sweep_index=jnp.zeros(n, jnp.int32),
-            false_positives=jnp.int32(0), retasked=jnp.asarray(False), key=k_next, crashed_any=jnp.asarray(False),
+            covered=jnp.zeros((self.grid, self.grid), bool), sweep=sweep, sweep_index=jnp.zeros(n, jnp.int32),
+            sweep_distance=jnp.linalg.norm(start[:, :2] - sweep[:, 0, :2], axis=-1), false_positives=jnp.int32(0), retasked=jnp.asarray(False), key=k_next, crashed_any=jnp.asarray(False),
         )
         return state, start, jnp.zeros(n)
 
@@ -155,15 +164,13 @@ class Search:
         first = inside & ~task.covered[cell[:, 0], cell[:, 1]]
         covered = task.covered.at[cell[:, 0], cell[:, 1]].max(inside)
 
-        target_pt = jnp.take_along_axis(task.sweep, jnp.minimum(task.sweep_index, task.sweep.shape[1] - 1)[:, None, None], axis=1)[:, 0]
-        reached = jnp.linalg.norm(drones.pos - target_pt, axis=-1) < tp.reach_radius
-        sweep_index = jnp.minimum(task.sweep_index + reached.astype(jnp.int32), task.sweep.shape[1] - 1)
+        sweep_index, sweep_distance, progress, reached = self._follow_plan(tp, task.sweep, task.sweep_index, task.sweep_distance, drones.pos, flying)
 
         crashed = drones.crashed & params.team_mask
         crashed_any = task.crashed_any | jnp.any(crashed)
         new = SearchState(
             centre=task.centre, targets=task.targets, decoys=task.decoys, found=found, declared=declared,
-            dwell=dwell, decoy_dwell=decoy_dwell, covered=covered, sweep=task.sweep, sweep_index=sweep_index,
+            dwell=dwell, decoy_dwell=decoy_dwell, covered=covered, sweep=task.sweep, sweep_index=sweep_index, sweep_distance=sweep_distance,
             false_positives=task.false_positives + new_fp, retasked=task.retasked, key=task.key, crashed_any=crashed_any,
         )
         # Re-tasking: a new area, new targets and decoys, a new plan, coverage reset.
@@ -171,12 +178,13 @@ class Search:
         centre_b = task.centre + tp.retask_offset
         targets_b, decoys_b = self._draw_area(task.key, tp, centre_b)
         n = self.n_agents
+        sweep_b = self._plan(tp, centre_b)
         moved = SearchState(
             centre=centre_b, targets=targets_b, decoys=decoys_b,
             found=jnp.zeros(self.n_targets, bool), declared=jnp.zeros(self.n_decoys, bool),
             dwell=jnp.zeros((n, self.n_targets), jnp.int32), decoy_dwell=jnp.zeros((n, self.n_decoys), jnp.int32),
-            covered=jnp.zeros((self.grid, self.grid), bool), sweep=self._plan(tp, centre_b), sweep_index=jnp.zeros(n, jnp.int32),
-            false_positives=new.false_positives, retasked=jnp.asarray(True), key=task.key, crashed_any=crashed_any,
+            covered=jnp.zeros((self.grid, self.grid), bool), sweep=sweep_b, sweep_index=jnp.zeros(n, jnp.int32),
+            sweep_distance=jnp.linalg.norm(drones.pos[:, :2] - sweep_b[:, 0, :2], axis=-1), false_positives=new.false_positives, retasked=jnp.asarray(True), key=task.key, crashed_any=crashed_any,
         )
         new = jax.tree_util.tree_map(lambda b, a: jnp.where(retask_now, b, a), moved, new)
         all_found = jnp.all(new.found)
@@ -187,10 +195,32 @@ class Search:
             "new_coverage": first.astype(jnp.float32),
             "new_area_km2": first.astype(jnp.float32) * (tp.area / self.grid) ** 2 / 1e6,
             "revisit": (inside & ~first).astype(jnp.float32),
+            "progress": jnp.where(retask_now, 0.0, progress),
+            "reached": jnp.where(retask_now, 0.0, reached),
+            "misidentifying": (sees & high[:, 0]).astype(jnp.float32),
             "crashed": crashed.astype(jnp.float32),
             "retasked": retask_now.astype(jnp.float32),
         }
         return TaskStep(task=new, signals=signals, terminated=crashed_any | (new.retasked & all_found), success=success)
+
+    @staticmethod
+    def _follow_plan(tp: SearchParams, sweep, index, distance, pos, flying):
+        """Advance each drone's sweep point once it is reached: (index, distance to the point, m
+        closed, 1 where the drone reached a point and moved on this tick)."""
+        # The plan is a ground track: reaching a point and closing on it are judged in N and E,
+        # so a drone flying below the sweep altitude (decoys are told apart lower down) still
+        # follows it.
+        last = sweep.shape[1] - 1
+        point = jnp.take_along_axis(sweep, index[:, None, None], axis=1)[:, 0]
+        dist = jnp.linalg.norm(pos[:, :2] - point[:, :2], axis=-1)
+        reached = dist < tp.reach_radius
+        new_index = jnp.minimum(index + reached.astype(jnp.int32), last)
+        new_point = jnp.take_along_axis(sweep, new_index[:, None, None], axis=1)[:, 0]
+        # Closing on the point counts; the jump to the next point on arrival does not.
+        progress = jnp.where(reached | ~flying, 0.0, distance - dist)
+        # The last point holds the drone: arriving there again and again must not pay again.
+        moved_on = reached & flying & (index < last)
+        return new_index, jnp.linalg.norm(pos[:, :2] - new_point[:, :2], axis=-1), progress, moved_on.astype(jnp.float32)
 
     def mission(self, params: EnvParams, task: SearchState, drones, meas, comms) -> jax.Array:
         tp = params.task
