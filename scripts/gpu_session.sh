@@ -4,8 +4,8 @@
 # env-step profile (PROFILE_IDS at PROFILE_WORLDS), the training-throughput benchmark (TRAIN_IDS, TRAIN_WORLDS,
 # TRAIN_ROLLOUTS, TRAIN_MINIBATCHES, TRAIN_EPOCHS), the simulator baselines (BASELINE_SIMS, with .wheels-baselines
 # carried too: scripts/baseline_wheels.sh), and a curriculum run (CURRICULUM=1; STAGES, LEARNER="k=v ...",
-# STAGE_LIMIT seconds) with --preset full.
-# Everything lands in $OUT. The run folder (RUN_DIR, default .gpu-run/run, an ignored path, so it and the
+# STAGE_LIMIT seconds, CHAIN=1 for a run per stage) with --preset full.
+# Everything lands in $OUT. The run folder (.gpu-run/RUN_NAME, default .gpu-run/run, an ignored path, so it and the
 # XLA cache in .xla-cache survive between calls while the machine stays warm) comes back as run.tar.gz
 # without checkpoints; RESUME=1 continues it; FROM_RUN=<folder> lets a new run's stages start from another's.
 set -uo pipefail
@@ -31,15 +31,35 @@ fi
 if [ -n "${BASELINE_SIMS:-}" ]; then
   timeout "${BASELINE_S:-120}" python3 -m defoneos_mava.bench baseline --sims "$BASELINE_SIMS" --drones "${BASELINE_DRONES:-1,32}" --total "${BASELINE_TOTALS:-65536}" --ticks 10 --repeats 3 --output "$OUT" 2>&1 | tail -n 12
 fi
-if [ "${CURRICULUM:-0}" = 1 ]; then
-  run_dir="${RUN_DIR:-.gpu-run/run}"; mkdir -p "$(dirname "$run_dir")"
-  args=(--curriculum curricula/counter-drone-v1.yaml --preset full --output "$run_dir" --no-progress)
-  [ -n "${STAGES:-}" ] && args+=(--stages "$STAGES")
-  [ -n "${FROM_RUN:-}" ] && args+=(--from-run "$FROM_RUN")
+# One curriculum run (CURRICULUM=1), or with CHAIN=1 one run per stage of STAGES, each starting
+# from the one before (FROM_RUN for the first) and going on after a stage that fails its gate, so
+# every stage gets its turn and its own report within one call.
+train_run() {  # run_dir [from_run] [stages]
+  local args=(--curriculum curricula/counter-drone-v1.yaml --preset full --output "$1" --no-progress)
+  [ -n "${3:-}" ] && args+=(--stages "$3")
+  [ -n "${2:-}" ] && args+=(--from-run "$2")
   [ -n "${STAGE_LIMIT:-}" ] && args+=(--stage-time-limit "$STAGE_LIMIT")
   [ "${RESUME:-0}" = 1 ] && args+=(--resume)
   for kv in ${LEARNER:-}; do args+=(--learner "$kv"); done
-  timeout "${CURRICULUM_S:-420}" python3 -m defoneos_mava.train "${args[@]}" > "$OUT/train.log" 2>&1
-  echo "train exit: $?"; grep -E "gate attempt|error|PASS|FAIL|report" "$OUT/train.log" | tail -n 20
-  tar -C "$(dirname "$run_dir")" -czf "$OUT/run.tar.gz" --exclude checkpoints --exclude tensorboard "$(basename "$run_dir")" && ls -la "$OUT"
+  mkdir -p "$(dirname "$1")"
+  timeout "$4" python3 -m defoneos_mava.train "${args[@]}" >> "$OUT/train.log" 2>&1
+  echo "train $1 exit: $?"
+}
+if [ "${CURRICULUM:-0}" = 1 ]; then
+  deadline=$((SECONDS + ${CURRICULUM_S:-420}))
+  runs=()
+  if [ "${CHAIN:-0}" = 1 ]; then
+    from="${FROM_RUN:-}"
+    for stage in ${STAGES//,/ }; do
+      left=$((deadline - SECONDS)); [ "$left" -le 30 ] && { echo "no time left for $stage"; break; }
+      train_run ".gpu-run/$stage" "$from" "$stage" "$left"; runs+=("$stage"); from=".gpu-run/$stage"
+    done
+  else
+    run_dir=".gpu-run/${RUN_NAME:-run}"
+    train_run "$run_dir" "${FROM_RUN:-}" "${STAGES:-}" "${CURRICULUM_S:-420}"; runs+=("$(basename "$run_dir")")
+  fi
+  grep -E "gate attempt|error|PASS|FAIL|report" "$OUT/train.log" | tail -n 30
+  made=(); for r in "${runs[@]}"; do [ -d ".gpu-run/$r" ] && made+=("$r"); done
+  [ "${#made[@]}" -gt 0 ] && tar -C .gpu-run -czf "$OUT/run.tar.gz" --exclude checkpoints --exclude tensorboard "${made[@]}"
+  ls -la "$OUT"
 fi
