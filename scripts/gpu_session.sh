@@ -8,6 +8,7 @@
 # Everything lands in $OUT. The run folder (.gpu-run/RUN_NAME, default .gpu-run/run, an ignored path, so it and the
 # XLA cache in .xla-cache survive between calls while the machine stays warm) comes back as run.tar.gz
 # without checkpoints; RESUME=1 continues it; FROM_RUN=<folder> lets a new run's stages start from another's.
+# Pass DEFONEOS_COMMIT=<sha> for the benchmark files: the device's copy of the tree may carry a stale .git.
 set -uo pipefail
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 wheels=(.wheels-gpu/*.whl); [ -d .wheels-baselines ] && wheels+=(.wheels-baselines/*.whl)
@@ -34,7 +35,7 @@ fi
 # One curriculum run (CURRICULUM=1), or with CHAIN=1 one run per stage of STAGES, each starting
 # from the one before (FROM_RUN for the first) and going on after a stage that fails its gate, so
 # every stage gets its turn and its own report within one call.
-train_run() {  # run_dir [from_run] [stages]
+train_run() {  # run_dir from_run stages seconds (from_run and stages may be empty)
   local args=(--curriculum curricula/counter-drone-v1.yaml --preset full --output "$1" --no-progress)
   [ -n "${3:-}" ] && args+=(--stages "$3")
   [ -n "${2:-}" ] && args+=(--from-run "$2")

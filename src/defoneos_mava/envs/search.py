@@ -12,11 +12,11 @@ target of the new area is found.
 
 Per-step signals: ``found`` (N,) targets this drone confirmed this tick; ``false_positive``
 (N,) decoys it declared this tick; ``new_coverage`` (N,) cells it covered first this tick;
-``progress`` (N,) m it closed horizontally on its next sweep point this tick (0 on the tick it reaches one,
-and on the re-tasking tick, when the point changes); ``reached`` (N,) 1 on the tick it reaches
-a sweep point and moves on to the next (the last point of its plan holds it and never counts); ``misidentifying`` (N,) 1 while it senses
-from above ``identify_alt``, where a decoy can pass for a target; ``crashed`` (N,); ``retasked`` () 1 on
-the tick of the re-tasking.
+``progress`` (N,) m it closed on its next sweep point this tick, in N and E (0 on the tick it
+reaches one, and on the re-tasking tick, when the point changes); ``reached`` (N,) 1 on the
+tick it reaches a sweep point and moves on to the next (the last point of its plan holds it and
+never counts); ``misidentifying`` (N,) 1 while it senses from above ``identify_alt``, where a
+decoy can pass for a target; ``crashed`` (N,); ``retasked`` () 1 on the tick of the re-tasking.
 
 Mission slots (90-99): the drone's next sweep point (from a lawnmower plan over its strip of the
 area) minus its estimated position / 100 m (3); area centre minus estimated position, N and E /
@@ -85,7 +85,7 @@ class Search:
         "new_coverage": "cells this drone covered first this tick",
         "new_area_km2": "km^2 this drone covered first this tick",
         "revisit": "1 while this drone sweeps a cell already covered",
-        "progress": "m this drone closed on its next sweep point this tick",
+        "progress": "m this drone closed on its next sweep point this tick, in N and E",
         "reached": "1 on the tick this drone reached a sweep point and moved on to its next",
         "misidentifying": "1 while this drone senses from above identify_alt, where a decoy can pass for a target",
         "crashed": "1 on the tick this drone crashed",
