@@ -45,6 +45,11 @@ data:
         success_threshold: 0.75
         eval_episodes: 500
         init_from: s3_formation
+        # Measured on the CPU (README, "The curriculum on this CPU"): with the preset's 1e-3 and no
+        # entropy bonus the policy peaked and then forgot; a 60 s search whose success comes at
+        # the end also needs a longer horizon than 0.99 (5 s) gives.
+        overrides:
+          learner: {learning_rate: 3.0e-4, ent_coef: 0.005, gamma: 0.995}
       - id: s5_payload
         env: payload-v0
         description: Eight-drone payload delivery against scripted red interceptors, EW jamming, GPS spoofing.
