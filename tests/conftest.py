@@ -1,4 +1,4 @@
-"""Shared helpers for the tests: build a simulator, fly it, and read results as numpy."""
+"""Shared helpers for the tests: build a simulator or an env, fly it, and read results as numpy."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 sys.path.insert(0, str(ROOT / "tests"))
 
+from defoneos_mava.envs.core import EnvState, SwarmEnv  # noqa: E402
 from defoneos_mava.sim import simulator as sim  # noqa: E402
 
 AIRFRAMES = ["crazyflie", "strix"]
@@ -91,3 +92,20 @@ def tiny_run(tmp_path_factory) -> Path:
     with pytest.raises(StageFailed):
         run(RunOptions(curriculum=cur, output=tmp / "run", progress=False))
     return tmp / "run"
+
+
+def record(env: SwarmEnv, params, policy, key, ticks: int):
+    """One episode tick by tick: (signals, blue and red positions and velocities, task state)
+    after each tick, stacked over time; ticks after the end repeat the final state, with their
+    signals zero."""
+    state = env.reset(key, params)
+
+    def body(s: EnvState, k):
+        over = s.done | s.truncated
+        nxt = env.step(s, policy(s, k))
+        nxt = jax.tree_util.tree_map(lambda new, old: jnp.where(over, old, new), nxt, s)
+        signals = jax.tree_util.tree_map(lambda x: jnp.where(over, jnp.zeros_like(x), x), nxt.signals)
+        return nxt, (signals, nxt.sim.pos, nxt.sim.vel, nxt.task)
+
+    _, out = jax.jit(lambda s, ks: jax.lax.scan(body, s, ks))(state, jax.random.split(key, ticks))
+    return jax.tree_util.tree_map(np.asarray, out)

@@ -18,6 +18,8 @@ from defoneos_mava.envs.rollout import run_episodes, scripted, uniform_random
 from defoneos_mava.errors import UserError
 from defoneos_mava.struct import replace
 
+from conftest import record
+
 ROOT = Path(__file__).resolve().parents[1]
 EPISODES = 50  # seeded: the same 50 episodes every run (the scenario benchmarks fly 100 a family)
 
@@ -239,40 +241,29 @@ def test_reward_docs_are_generated_from_the_registry_and_the_signals():
     assert (ROOT / "docs" / "rewards.md").read_text() == rewards_markdown(), "run python -m defoneos_mava.envs.docs"
 
 
-def _fly(env, params, policy, ticks: int, key=jax.random.PRNGKey(0)):
-    """(final state, signals stacked over ticks) of one world flown by ``policy(state)``."""
-
-    def tick(state, _):
-        state = env.step(state, policy(state))
-        return state, state.signals
-
-    return jax.jit(lambda k: jax.lax.scan(tick, env.reset(k, params), None, length=ticks))(key)
-
-
 def test_search_pays_for_closing_on_the_plan_and_flags_sensing_from_too_high():
     env, params = make("search-v0")
-    final, signals = _fly(env, params, env.task.scripted_policy, 400)  # before the re-tasking at 30 s
+    signals, _, _, task = record(env, params, scripted(env), jax.random.PRNGKey(0), 400)  # before the re-tasking at 30 s
     # Each sweep point reached is one event, matching how far the plan advanced.
-    np.testing.assert_array_equal(np.asarray(signals["reached"]).sum(0), np.asarray(final.task.sweep_index))
-    assert int(final.task.sweep_index.min()) >= 1
+    np.testing.assert_array_equal(signals["reached"].sum(0), task.sweep_index[-1])
+    assert int(task.sweep_index[-1].min()) >= 1
     # The lawnmower closes on its points all the way: tens of metres of progress per drone.
-    assert float(np.asarray(signals["progress"]).sum(0).min()) > 30.0
+    assert float(signals["progress"].sum(0).min()) > 30.0
     # At the planner's 10 m the sensor identifies decoys: never flagged.
-    assert float(np.asarray(signals["misidentifying"]).sum()) == 0.0
+    assert float(signals["misidentifying"].sum()) == 0.0
 
-    def too_high(state):  # the same sweep, but climbing to 16 m (above identify_alt, 12 m)
+    def too_high(state, key):  # the same sweep, but climbing to 16 m (above identify_alt, 12 m)
         alt = params.task.search_alt - state.obs.agents_view[:, obs.OBS_MISSION + 9] * 10.0
         action = env.task.scripted_policy(state)
         return action.at[:, 2].set(jnp.clip(alt - 16.0, -2.0, 2.0) / 10.0)
 
-    _, high = _fly(env, params, too_high, 400)
-    assert float(np.asarray(high["misidentifying"])[100:].min()) == 1.0  # climbed past 12 m by 5 s, and stays
+    high = record(env, params, too_high, jax.random.PRNGKey(0), 400)[0]
+    assert float(high["misidentifying"][100:].min()) == 1.0  # climbed past 12 m by 5 s, and stays
 
 
 def test_formation_flags_a_leader_that_outruns_the_cruise_speed():
     env, params = make("formation-v0")
-    sprint = lambda state: jnp.zeros((env.n_agents, 4)).at[0, 0].set(0.8)  # leader 12 m/s north, follower holds
-    _, signals = _fly(env, params, sprint, 80)
-    overspeed = np.asarray(signals["overspeed"])
+    sprint = lambda state, key: jnp.zeros((env.n_agents, 4)).at[0, 0].set(0.8)  # leader 12 m/s north, follower holds
+    overspeed = record(env, params, sprint, jax.random.PRNGKey(0), 80)[0]["overspeed"]
     assert overspeed[-20:, 0].min() > 5.0  # 12 m/s against a 5 m/s cruise speed
     assert float(overspeed[:, 1:].max()) == 0.0  # followers are never charged

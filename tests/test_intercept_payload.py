@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 
 from defoneos_mava.envs import observations as obs
-from defoneos_mava.envs.core import EnvState, SwarmEnv
 from defoneos_mava.envs.intercept import greedy_assignment
 from defoneos_mava.envs.payload import P_CARRYING, P_DELIVERED, P_DZ_GPS
 from defoneos_mava.envs.registry import make
 from defoneos_mava.envs.rollout import run_episodes, scripted
 from defoneos_mava.struct import replace
+
+from conftest import record
 
 IDS = ["intercept-v0", "payload-v0"]
 ADV = slice(120, 200)
@@ -31,23 +32,6 @@ def with_task(params, **changes):
 
 def adversary_slots(view: np.ndarray) -> np.ndarray:
     return view[..., ADV].reshape(*view.shape[:-1], obs.ADVERSARIES, obs.ADVERSARY_WIDTH)
-
-
-def record(env: SwarmEnv, params, policy, key, ticks: int):
-    """One episode tick by tick: (signals, blue and red positions and velocities, task state)
-    after each tick, stacked over time; ticks after the end repeat the final state, with their
-    signals zero."""
-    state = env.reset(key, params)
-
-    def body(s: EnvState, k):
-        over = s.done | s.truncated
-        nxt = env.step(s, policy(s, k))
-        nxt = jax.tree_util.tree_map(lambda new, old: jnp.where(over, old, new), nxt, s)
-        signals = jax.tree_util.tree_map(lambda x: jnp.where(over, jnp.zeros_like(x), x), nxt.signals)
-        return nxt, (signals, nxt.sim.pos, nxt.sim.vel, nxt.task)
-
-    _, out = jax.jit(lambda s, ks: jax.lax.scan(body, s, ks))(state, jax.random.split(key, ticks))
-    return jax.tree_util.tree_map(np.asarray, out)
 
 
 @pytest.mark.parametrize("env_id", IDS)
