@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..envs.core import SAFETY_METRICS, TICK_S, EnvParams, EnvState, SwarmEnv
-from ..envs.rollout import run_episode
+from ..envs.rollout import run_batch
 from ..errors import UserError
 from ..learn import checkpoint as ckpt
 from ..learn import networks as nets
@@ -88,7 +88,7 @@ def _batch_fn(env: SwarmEnv, policy, ticks: int):
     objects (the shield comparison flies the same policy twice with different params)."""
     if _LAST_BATCH and _LAST_BATCH[0] is env and _LAST_BATCH[1] is policy and _LAST_BATCH[2] == ticks:
         return _LAST_BATCH[3]
-    fn = jax.jit(lambda params, keys: jax.vmap(lambda k: run_episode(env, params, policy, k, ticks))(keys))
+    fn = jax.jit(lambda params, keys: run_batch(env, params, policy, keys, ticks))
     _LAST_BATCH[:] = [env, policy, ticks, fn]
     return fn
 

@@ -28,7 +28,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ..distributed import compiled_in_step
 from ..envs.core import AutoReset, EnvParams, EnvState, SwarmEnv
 from ..audit import digest as trajectory
-from ..envs.rollout import run_episode, run_episode_traced
+from ..envs.rollout import run_batch, run_batch_traced
 from ..struct import pytree_dataclass, replace
 from . import distribution as dist
 from . import networks as nets
@@ -433,16 +433,13 @@ def make_evaluator(env: SwarmEnv, params: EnvParams, episodes: int, *, digests: 
     snapshots."""
     ticks = int(params.episode_ticks)
 
-    def one(actor: dict, key: jax.Array, p: EnvParams) -> tuple[EnvState, jax.Array]:
-        policy = lambda s, k: policy_mode(actor, s.obs.agents_view)
-        if not digests:
-            return run_episode(env, p, policy, key, ticks), jnp.zeros((2,), jnp.uint32)
-        return run_episode_traced(env, p, policy, key, ticks, trajectory_fold, trajectory.init_digest(1)[0])
-
     @jax.jit
     def run(actor: dict, key: jax.Array, p: EnvParams) -> tuple[EnvState, jax.Array]:
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(episodes))
-        return jax.vmap(one, in_axes=(None, 0, None))(actor, keys, p)
+        policy = lambda s, k: policy_mode(actor, s.obs.agents_view)
+        if not digests:
+            return run_batch(env, p, policy, keys, ticks), jnp.zeros((episodes, 2), jnp.uint32)
+        return run_batch_traced(env, p, policy, keys, ticks, trajectory_fold, trajectory.init_digest(1)[0])
 
     def evaluate(actor: dict, key: jax.Array, p: EnvParams | None = None) -> Any:
         final, d = run(actor, key, params if p is None else p)
