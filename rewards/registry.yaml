@@ -330,7 +330,8 @@ terms:
     unit: points per metre
     description: >-
       Metres closed on the current waypoint (the leader's route point in formation, the drone's
-      next sweep point of the planner's lawnmower in search).
+      next sweep point of the planner's lawnmower in search, the drop gap of a carrying drone in
+      payload: distance to its zone plus height above the drop altitude).
   - name: waypoint_reached
     category: shaping
     expression: reached
@@ -485,5 +486,5 @@ profiles:
   patrol: {patrol_refresh: 1, patrol_gap: -5, crash: -10}
   escort: {escort_station: 1, threat_detected: 5, ied_marked: 5, convoy_hit: -20, crash: -10}
   intercept: {intercept_rogue: 10, civilian_casualty: -50, missed_intercept: -20, crash: -10, hostile_approach: -0.001}
-  payload: {payload_delivered: 10, payload_lost: -10, crash: -10, drop_approach: -0.002}
+  payload: {payload_delivered: 10, payload_lost: -10, waypoint_progress: 0.5, episode_success: 50, crash: -10}
   contest: {intercept_rogue: 10, contest_captured: -10, capture_progress: 0.05, friendly_fire: -50, crash: -20, hill_control: 0.05}

@@ -267,3 +267,23 @@ def test_formation_flags_a_leader_that_outruns_the_cruise_speed():
     overspeed = record(env, params, sprint, jax.random.PRNGKey(0), 80)[0]["overspeed"]
     assert overspeed[-20:, 0].min() > 5.0  # 12 m/s against a 5 m/s cruise speed
     assert float(overspeed[:, 1:].max()) == 0.0  # followers are never charged
+
+
+def test_payload_pays_for_closing_on_the_drop_gap_descent_included():
+    env, params = make("payload-v0")
+    signals, pos, _, task = record(env, params, scripted(env), jax.random.PRNGKey(0), 1200)
+    delivered = task.delivered[-1]
+    assert delivered.sum() >= 4  # the scripted baseline delivers most of the team's payloads
+    # A delivering drone is paid for all of its gap: the start's distance and height above the
+    # drop altitude, less what is left at the drop (inside the zone, below the drop altitude).
+    start_gap = task.drop_gap[0] + signals["progress"][0]
+    paid = signals["progress"].sum(0)
+    zone = np.asarray(task.dz[0])[np.arange(env.n_agents) % env.task.n_drop_zones]
+    assert np.all(np.abs(paid - start_gap)[delivered] < float(params.task.dz_radius))
+    assert float(np.linalg.norm(pos[0, : env.n_agents, :2] - zone, axis=-1).min()) > 150.0
+    # Not carrying (delivered, lost or never flying), nothing is paid.
+    after = np.cumsum(signals["delivered"], 0) - signals["delivered"] > 0  # the ticks after the drop
+    assert float(np.abs(np.where(after, signals["progress"], 0.0)).max()) == 0.0
+    # Hovering at the base closes nothing.
+    still = record(env, params, lambda s, k: jnp.zeros((env.n_agents, 4)), jax.random.PRNGKey(0), 60)[0]
+    assert float(np.abs(still["progress"]).sum(0).max()) < 1.0

@@ -35,7 +35,9 @@ drone has delivered or been lost, or when too few payloads are left to meet the 
 
 Per-step signals: ``delivered`` (N,) 1 on the tick this drone drops its payload; ``lost`` (N,)
 1 on the tick red captures it; ``distance_to_drop`` (N,) m, true horizontal distance to its drop
-zone while it carries (0 otherwise); ``jammed`` (N,) inside a jamming zone; ``spoofed`` (N,)
+zone while it carries (0 otherwise); ``progress`` (N,) m this carrying drone closed this tick on
+its drop gap (the horizontal distance to its zone plus its height above the drop altitude, so
+the descent counts too); ``jammed`` (N,) inside a jamming zone; ``spoofed`` (N,)
 its GPS is spoofed this tick; ``crashed`` (N,).
 
 Mission slots (90-99): base minus the navigation estimate N, E / 100 m (2); the nearest jamming
@@ -150,6 +152,7 @@ class PayloadState:
     nav: jax.Array  # (N, 3) the navigation filter's position estimate
     nav_reject: jax.Array  # (N,) bool: no fix accepted this tick
     fix_age: jax.Array  # (N,) s since the last accepted fix
+    drop_gap: jax.Array  # (N,) m: horizontal distance to the drop zone plus height above the drop altitude
     crashed_any: jax.Array
 
 
@@ -166,6 +169,12 @@ def _nearest_circle(rel: jax.Array, radius: jax.Array) -> jax.Array:
     i = jnp.argmin(jnp.linalg.norm(rel, axis=-1), axis=1)
     near = jnp.take_along_axis(rel, i[:, None, None], axis=1)[:, 0]
     return jnp.concatenate([near, radius[i][:, None]], -1) / obs.POS_SCALE
+
+
+def _drop_gap(tp, pos: jax.Array, zone: jax.Array) -> jax.Array:
+    """(N,) m a drone at ``pos`` (N, 3 NED) still has to close to drop at ``zone`` (N, 2): the
+    horizontal distance plus the height above the drop altitude."""
+    return jnp.linalg.norm(pos[:, :2] - zone, axis=-1) + jnp.maximum(-pos[:, 2] - tp.drop_alt, 0.0)
 
 
 def _rotate(v: jax.Array, angle: jax.Array) -> jax.Array:
@@ -221,6 +230,7 @@ class Payload:
         "delivered_after_jamming": "1 on the tick this drone delivers, having been jammed earlier in the episode",
         "lost": "1 on the tick red captures this drone",
         "distance_to_drop": "m, true horizontal distance to its drop zone while it carries (0 otherwise)",
+        "progress": "m this carrying drone closed on its drop gap this tick (horizontal distance to its zone plus height above the drop altitude)",
         "jammed": "1 while inside a jamming zone",
         "spoofed": "1 while its GPS is spoofed",
         "spoof_rejected": "1 on the tick a spoofing jump begins and its navigation filter rejects the fix",
@@ -286,7 +296,7 @@ class Payload:
             hold=jnp.zeros((m, n), jnp.int32), identified=jnp.zeros((n, m), bool), track_err=jnp.zeros((n, m, 3)),
             jammed=jnp.zeros(n, bool), spoofed=jnp.zeros(n, bool), spoof_ticks=jnp.zeros(n, jnp.int32), jam_exposed=jnp.zeros(n, bool),
             gps=blue, gps_ok=jnp.ones(n, bool), nav=blue, nav_reject=jnp.zeros(n, bool), fix_age=jnp.zeros(n),
-            crashed_any=jnp.asarray(False),
+            drop_gap=_drop_gap(tp, blue, dz[jnp.arange(n) % d]), crashed_any=jnp.asarray(False),
         )
         return state, jnp.concatenate([blue, red]), jnp.zeros(n + m)
 
@@ -350,6 +360,8 @@ class Payload:
         blue = drones.pos[:n]
         carrying = task.carrying & self._blue_flying(params, drones)
         to_drop = jnp.linalg.norm(blue[:, :2] - self._assigned(task), axis=-1)
+        drop_gap = _drop_gap(tp, blue, self._assigned(task))
+        progress = jnp.where(carrying, task.drop_gap - drop_gap, 0.0)
         speed = jnp.linalg.norm(drones.vel[:n], axis=-1)
         drop = carrying & (to_drop < tp.dz_radius) & (-blue[:, 2] < tp.drop_alt) & (speed < tp.drop_speed)
         carrying = carrying & ~drop
@@ -366,7 +378,7 @@ class Payload:
             carrying=carrying, delivered=task.delivered | drop, lost=lost, hold=hold, identified=task.identified,
             track_err=tp.track_noise * jax.random.normal(key, (n, m, 3)),
             jammed=jammed, spoofed=spoofed, spoof_ticks=spoof_ticks, jam_exposed=task.jam_exposed | jammed,
-            gps=gps, gps_ok=gps_ok, nav=nav, nav_reject=nav_reject, fix_age=fix_age,
+            gps=gps, gps_ok=gps_ok, nav=nav, nav_reject=nav_reject, fix_age=fix_age, drop_gap=drop_gap,
             crashed_any=task.crashed_any | jnp.any(crashed),
         )
         new = replace(new, identified=task.identified | self._detected(params, new, drones))
@@ -383,6 +395,7 @@ class Payload:
             "spoof_rejected": (spoofed & nav_reject & (spoof_ticks == 1) & team).astype(jnp.float32),
             "lost": caught.astype(jnp.float32),
             "distance_to_drop": jnp.where(carrying, to_drop, 0.0),
+            "progress": progress,
             "jammed": (jammed & team).astype(jnp.float32),
             "spoofed": (spoofed & team).astype(jnp.float32),
             "crashed": crashed.astype(jnp.float32),
