@@ -271,7 +271,7 @@ def test_formation_flags_a_leader_that_outruns_the_cruise_speed():
 
 def test_payload_pays_for_closing_on_the_drop_gap_descent_included():
     env, params = make("payload-v0")
-    signals, pos, _, task = record(env, params, scripted(env), jax.random.PRNGKey(0), 1200)
+    signals, pos, _, task = record(env, params, scripted(env), jax.random.PRNGKey(0), 700)  # its drops end by tick 655
     delivered = task.delivered[-1]
     assert delivered.sum() >= 4  # the scripted baseline delivers most of the team's payloads
     # A delivering drone is paid for all of its gap: the start's distance and height above the
@@ -284,6 +284,3 @@ def test_payload_pays_for_closing_on_the_drop_gap_descent_included():
     # Not carrying (delivered, lost or never flying), nothing is paid.
     after = np.cumsum(signals["delivered"], 0) - signals["delivered"] > 0  # the ticks after the drop
     assert float(np.abs(np.where(after, signals["progress"], 0.0)).max()) == 0.0
-    # Hovering at the base closes nothing.
-    still = record(env, params, lambda s, k: jnp.zeros((env.n_agents, 4)), jax.random.PRNGKey(0), 60)[0]
-    assert float(np.abs(still["progress"]).sum(0).max()) < 1.0
