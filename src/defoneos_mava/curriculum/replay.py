@@ -146,7 +146,7 @@ def replay_track(run_dir: Path, episode: int, *, stage: str | None = None, attem
 
 
 def _alone(env, params, actor, episode_key: jax.Array) -> jax.Array:
-    """Episode ``episode_key`` by itself (no batch), its digest as (1, 2)."""
+    """Episode ``episode_key`` by itself (a batch of one on the evaluation's loop), its digest as (1, 2)."""
     from ..envs.rollout import run_batch_traced
     from ..learn.mappo import policy_mode, trajectory_fold
 
