@@ -25,7 +25,8 @@ flags = {
     "autotune0+cheap_llvm": "--xla_gpu_autotune_level=0 --xla_llvm_disable_expensive_passes=true",
 }
 rows = []
-worlds, episodes = (sys.argv[3:5] + ["2048", "500"][len(sys.argv[3:5]):])
+worlds = sys.argv[3] if len(sys.argv) > 3 else "2048"
+episodes = sys.argv[4] if len(sys.argv) > 4 else "500"
 for env_id in sys.argv[1].split(","):
     for name, f in flags.items():
         env = {**os.environ, "XLA_FLAGS": f}

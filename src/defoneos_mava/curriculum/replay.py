@@ -147,12 +147,12 @@ def replay_track(run_dir: Path, episode: int, *, stage: str | None = None, attem
 
 def _alone(env, params, actor, episode_key: jax.Array) -> jax.Array:
     """Episode ``episode_key`` by itself (a batch of one on the evaluation's loop), its digest as (1, 2)."""
-    from ..envs.rollout import run_batch_traced
+    from ..envs.rollout import run_episode_traced
     from ..learn.mappo import policy_mode, trajectory_fold
 
     @jax.jit
     def run(key: jax.Array) -> jax.Array:
-        policy = lambda s, k: policy_mode(actor, s.obs.agents_view)
-        return run_batch_traced(env, params, policy, key[None], int(params.episode_ticks), trajectory_fold, trajectory.init_digest(1)[0])[1]
+        _, d = run_episode_traced(env, params, lambda s, k: policy_mode(actor, s.obs.agents_view), key, int(params.episode_ticks), trajectory_fold, trajectory.init_digest(1)[0])
+        return d[None]
 
     return run(episode_key)

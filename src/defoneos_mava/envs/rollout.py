@@ -32,20 +32,9 @@ def run_episode(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array
 def run_episode_traced(env: SwarmEnv, params: EnvParams, policy: Policy, key: jax.Array, ticks: int, fold: Callable[[Any, EnvState], Any], init: Any) -> tuple[EnvState, Any]:
     """``run_episode``, also folding every state of the episode (the first one included) into
     an accumulator: ``acc = fold(acc, state)`` (a trajectory digest, say). A finished world's
-    accumulator stops changing with its state."""
-    k_reset, k_policy = jax.random.split(key)
-    state = env.reset(k_reset, params)
-
-    def running(carry: tuple[EnvState, Any]) -> jax.Array:
-        s = carry[0]
-        return ~(s.done | s.truncated) & (s.step < ticks)
-
-    def body(carry: tuple[EnvState, Any]) -> tuple[EnvState, Any]:
-        s, acc = carry
-        nxt = env.step(s, policy(s, jax.random.fold_in(k_policy, s.step)))
-        return nxt, fold(acc, nxt)
-
-    return jax.lax.while_loop(running, body, (state, fold(init, state)))
+    accumulator stops changing with its state. It is ``run_batch_traced`` with a batch of one,
+    so a lone episode flies the evaluation's own loop."""
+    return jax.tree_util.tree_map(lambda x: x[0], run_batch_traced(env, params, policy, key[None], ticks, fold, init))
 
 
 def run_batch_traced(env: SwarmEnv, params: EnvParams, policy: Policy, keys: jax.Array, ticks: int, fold: Callable[[Any, EnvState], Any], init: Any) -> tuple[EnvState, Any]:

@@ -89,7 +89,7 @@ def _event_terms(env) -> list[tuple[str, object]]:
 
 
 def record_episode(env, params, policy, key: jax.Array, *, title: str, origin: tuple[float, float, float] | None = None) -> Track:
-    """Fly one episode as a batch of one through ``envs.rollout.run_batch_traced`` (the evaluation's own loop
+    """Fly one episode through ``envs.rollout.run_episode_traced`` (the evaluation's own loop
     and key scheme: an evaluation's episode i is ``fold_in(root, i)``) and keep every tick, from
     the reset state to the last."""
     ticks = int(params.episode_ticks)
@@ -99,14 +99,14 @@ def record_episode(env, params, policy, key: jax.Array, *, title: str, origin: t
     @jax.jit
     def run(key):
         # The rollout the evaluation flies, folding each state's frame into buffers at its tick.
-        from ..envs.rollout import run_batch_traced
+        from ..envs.rollout import run_episode_traced
 
         def fold(buffers, s):
             return jax.tree_util.tree_map(lambda buf, x: buf.at[s.step].set(x), buffers, frame(s))
 
         proto = jax.eval_shape(lambda: frame(env.reset(key, params)))
         empty = jax.tree_util.tree_map(lambda x: jnp.zeros((ticks + 1, *x.shape), x.dtype), proto)
-        last, frames = jax.tree_util.tree_map(lambda x: x[0], run_batch_traced(env, params, policy, key[None], ticks, fold, empty))
+        last, frames = run_episode_traced(env, params, policy, key, ticks, fold, empty)
         return frames, last.step, env.keep_out(last.params, last.task), last.params.airspace
 
     frames, last_step, keep_out, airspace = jax.device_get(run(key))
