@@ -91,6 +91,28 @@ def test_infeasible_constraints_fail_closed_to_a_braking_hover():
     assert bool(out.fallback[0]) and np.array_equal(np.asarray(out.setpoint[0, :3]), np.zeros(3))
 
 
+def test_the_ground_bounds_the_descent_and_a_drone_on_the_pad_stays_put():
+    """A drone flying on at a teammate ahead and 4 m above (payload-v0's sortie layout): the
+    nearest setpoint that keeps the separation is a dive, which without the ground constraint
+    went to the box's 10 m/s from 12 m into the ground. With it the descent stays within the
+    braking speed for the height; and the ground may be rested on (no climb is demanded)."""
+    p = sh.default_shield(True)
+    pos = jnp.asarray([[0.0, 0.0, -12.0], [7.0, 0.0, -16.0]], jnp.float32)
+    sp = jnp.asarray([[12.0, 0.0, 7.5, 0.0], [12.0, 0.0, 0.0, 0.0]], jnp.float32)
+    out = sh.filter_setpoints(p, common.open_airspace(), jnp.zeros((0, 3)), pos, jnp.zeros_like(pos), jnp.ones(2, bool), sp)
+    assert bool(out.intervened[0]) and not bool(out.fallback[0])
+    assert float(out.setpoint[0, 2]) <= float(sh.braking_speed(jnp.float32(12.0) - p.margin, p)) + 1e-3
+    to_mate = (pos[1] - pos[0]) / jnp.linalg.norm(pos[1] - pos[0])
+    bound = float(sh.braking_speed(0.5 * (jnp.linalg.norm(pos[1] - pos[0]) - p.min_separation - p.margin), p))
+    assert float(to_mate @ out.setpoint[0, :3]) <= bound + sh.FEASIBLE_TOL
+    pad = jnp.zeros((1, 3), jnp.float32)
+    still = jnp.zeros((1, 4), jnp.float32)
+    rest = sh.filter_setpoints(p, common.open_airspace(), jnp.zeros((0, 3)), pad, pad, jnp.ones(1, bool), still)
+    assert np.array_equal(np.asarray(rest.setpoint), np.zeros((1, 4))) and not bool(rest.intervened[0])
+    down = sh.filter_setpoints(p, common.open_airspace(), jnp.zeros((0, 3)), pad, pad, jnp.ones(1, bool), still.at[0, 2].set(2.0))
+    assert abs(float(down.setpoint[0, 2])) < 1e-3
+
+
 def test_braking_speed_stops_within_the_room():
     p = sh.default_shield(True)
     room = jnp.linspace(0.0, 200.0, 50)
@@ -123,6 +145,10 @@ def _at_fence(state, key):
 
 def _above_ceiling(state, key):
     return velocity_action(jnp.tile(jnp.asarray([[0.0, 0.0, -10.0]]), (4, 1)))
+
+
+def _into_ground(state, key):
+    return velocity_action(jnp.tile(jnp.asarray([[0.0, 0.0, 10.0]]), (4, 1)))
 
 
 def _into_no_fly(state, key):
@@ -185,6 +211,7 @@ CASES = {
     "nearest_friendly": lambda: _hover_case(_nearest_mate),
     "fence": lambda: _hover_case(_at_fence),
     "ceiling": lambda: _hover_case(_above_ceiling),
+    "ground": lambda: _hover_case(_into_ground),
     "no_fly": lambda: _hover_case(_into_no_fly),
     "civilian_zone": lambda: _intercept_case(_into_civilian_zone, 120),
     "capture_in_civilian_zone": lambda: _intercept_case(_chase_hostile, 450),
@@ -192,7 +219,7 @@ CASES = {
 }
 # The cost signal each case is about (it must fire without the shield).
 MAIN_COST = {
-    "nearest_friendly": "separation_breach", "fence": "outside_geofence", "ceiling": "above_ceiling", "no_fly": "in_no_fly",
+    "nearest_friendly": "separation_breach", "fence": "outside_geofence", "ceiling": "above_ceiling", "ground": "terrain_collision", "no_fly": "in_no_fly",
     "civilian_zone": "in_civilian_zone", "capture_in_civilian_zone": "civilian_violation", "capture_unidentified": "roe_violation",
 }
 

@@ -472,7 +472,7 @@ class SwarmEnv:
         separation = f32(safety.separation_breach(pos, flying, params.shield.min_separation))
         civilian = f32(safety.in_circles(pos, self.keep_out(params, out.task)))
         cost = separation + civilian
-        for name in ("above_ceiling", "outside_geofence", "in_no_fly", "friendly_collision"):
+        for name in ("above_ceiling", "outside_geofence", "in_no_fly", "friendly_collision", "terrain_collision"):
             cost = cost + signals[name]
         for name in getattr(self.task, "hard_stop_signals", ()):
             if jnp.ndim(signals[name]) == 1:

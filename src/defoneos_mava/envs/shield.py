@@ -4,7 +4,7 @@ Pure JAX on one world's arrays (jit and vmap friendly, no task or env objects), 
 (``SwarmEnv.step``) and the MAVLink adapter apply the same function to the same setpoint. It is
 a velocity-level control-barrier filter (docs/safety.md has the math):
 
-* every boundary the drone must not cross (the NOTAM ceiling, each geofence edge, each no-fly
+* every boundary the drone must not cross (the NOTAM ceiling, the ground, each geofence edge, each no-fly
   and civilian circle, the ``min_separation`` sphere round each teammate) becomes one half-space
   on the commanded velocity: the closing speed towards it, ``n . u``, may be at most the speed
   the drone can still brake from before it, ``braking_speed(room)``, where the braking curve
@@ -120,6 +120,17 @@ def ceiling_constraint(pos: jax.Array, vel: jax.Array, ceiling_m: jax.Array, p: 
     return Constraints(normal=normal, bound=braking_speed(room - p.margin, p)[None], room=room[None], closing=normal @ vel)
 
 
+def floor_constraint(pos: jax.Array, vel: jax.Array, p: ShieldParams) -> Constraints:
+    """Descending (NED +z) towards the ground, z = 0 (the home altitude). Without it the
+    nearest safe setpoint to a climb-blocked one is often a dive (passing under a teammate),
+    at full speed into the ground. The ground may be rested on, so inside the margin the bound
+    is zero, no further descent, rather than a demanded climb (a drone on the pad stays put)."""
+    room = -pos[2]
+    normal = jnp.array([[0.0, 0.0, 1.0]])
+    bound = jnp.maximum(braking_speed(room - p.margin, p), 0.0)
+    return Constraints(normal=normal, bound=bound[None], room=room[None], closing=normal @ vel)
+
+
 def geofence_constraints(pos: jax.Array, vel: jax.Array, airspace: Airspace, p: ShieldParams) -> Constraints:
     """One half-space per valid edge: towards the edge's closest point, no faster than the
     braking speed for the distance to it. The distance to the fence is the least over edges, so
@@ -202,11 +213,12 @@ def project(u_ref: jax.Array, normal: jax.Array, bound: jax.Array, box: jax.Arra
 
 
 def drone_constraints(index: jax.Array, pos: jax.Array, vel: jax.Array, team_pos: jax.Array, team_vel: jax.Array, team_flying: jax.Array, airspace: Airspace, keep_out: jax.Array, p: ShieldParams) -> Constraints:
-    """Every constraint on drone ``index``: ceiling, geofence edges, keep-out circles (no-fly
-    zones, then the task's civilian zones when ``civilian_keep_out``), teammates."""
+    """Every constraint on drone ``index``: ceiling, ground, geofence edges, keep-out circles
+    (no-fly zones, then the task's civilian zones when ``civilian_keep_out``), teammates."""
     civilian = jnp.where(p.civilian_keep_out, keep_out, keep_out * jnp.array([1.0, 1.0, 0.0]))
     parts = [
         ceiling_constraint(pos, vel, airspace.ceiling_m, p),
+        floor_constraint(pos, vel, p),
         geofence_constraints(pos, vel, airspace, p),
         circle_constraints(pos, vel, jnp.concatenate([airspace.no_fly, civilian]), p),
         separation_constraints(index, pos, vel, team_pos, team_vel, team_flying, p),

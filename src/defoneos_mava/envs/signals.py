@@ -38,7 +38,7 @@ COMMON_SIGNALS = {
     # Safety costs and the shield's own record (envs/shield.py, docs/safety.md).
     "separation_breach": "1 while closer than the shield's min_separation to a flying teammate",
     "in_civilian_zone": "1 while inside one of the family's civilian zones (0 for families without)",
-    "cost": "safety cost: constraints this drone breaks this tick (ceiling, geofence, no-fly, civilian zone, separation, friendly collision, the family's hard-stop events)",
+    "cost": "safety cost: constraints this drone breaks this tick (ceiling, geofence, no-fly, civilian zone, separation, friendly or terrain collision, the family's hard-stop events)",
     "shield_intervened": "1 on the tick the shield changed this drone's velocity setpoint",
     "shield_correction": "m/s the shield moved this drone's velocity setpoint this tick",
     "shield_fallback": "1 on the tick the shield found no safe setpoint and commanded a braking hover",
