@@ -76,3 +76,6 @@ print(f"  crash tick median {np.median(tick[crashed]) if crashed.any() else floa
 if "-v" in sys.argv:
     for e, a in zip(*np.nonzero(crashed)):
         print(f"  episode {e} drone {a}: tick {tick[e, a]}, altitude {alt[e, a]:.2f} m, vz before {vz[e, a]:.2f} m/s, {from_base[e, a]:.0f} m from base{', jammed' if jam[e, a] else ''}, nearest sphere gap {near[e, a]:.2f} m ({'blue' if near_blue[e, a] else 'red'})")
+if hasattr(final.task, "delivered"):  # payload-v0: how the carrying drones' episodes ended
+    end = {k: np.asarray(getattr(final.task, k))[:, :n] & team for k in ("delivered", "lost", "carrying")}
+    print("  at the end: " + ", ".join(f"{k} {int(v.sum())}" for k, v in end.items()) + f" of {int(team.sum()) * episodes} drones; episode ticks median {np.median(np.asarray(final.step)):.0f}")
