@@ -57,6 +57,11 @@ data:
         success_threshold: 0.70
         eval_episodes: 500
         init_from: s4_search
+        # Measured on the CPU (README, "The curriculum on this CPU"): without the safety shield the
+        # drones of a sortie, flying low on one line, collided (28-48 crashed drones a chunk; one
+        # crash ends the episode for the team); with it, none, and red's captures are what is left.
+        overrides:
+          env: {shield.enabled: true}
       - id: s6_selfplay
         env: selfplay-v0
         description: 8v8 self-play against frozen snapshots; gated against the scripted red team.

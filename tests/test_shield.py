@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from defoneos_mava.envs import shield as sh
@@ -292,7 +292,8 @@ _PARAMS3 = _ENV3.default_params(airspace=SAFE_AIR, shield=sh.default_shield(True
 
 def _in_safe_set(pos: np.ndarray, vel: np.ndarray, p: sh.ShieldParams, slack: float = 0.0) -> bool:
     """Every boundary's room (less the margin, plus ``slack``) covers the braking distance of
-    the drone's current closing speed towards it (teammates: half the room each)."""
+    the drone's current closing speed towards it (teammates: half the room each, for its half
+    of the pair's closing speed, as each drone's filter splits it)."""
     pos_j, vel_j, flying = jnp.asarray(pos, jnp.float32), jnp.asarray(vel, jnp.float32), jnp.ones(len(pos), bool)
     for i in range(len(pos)):
         c = sh.drone_constraints(jnp.int32(i), pos_j[i], vel_j[i], pos_j, vel_j, flying, SAFE_AIR, jnp.zeros((0, 3)), p)
@@ -300,7 +301,7 @@ def _in_safe_set(pos: np.ndarray, vel: np.ndarray, p: sh.ShieldParams, slack: fl
         room = np.asarray(c.room)[used] - float(p.margin) + slack
         is_team = (np.arange(len(used)) >= len(used) - len(pos))[used]  # separation comes last
         room = np.where(is_team, room / 2, room)
-        closing = np.maximum(np.asarray(c.normal)[used] @ vel[i], 0.0)
+        closing = np.maximum(np.asarray(c.closing)[used], 0.0)  # towards a teammate: this drone's half of the pair's
         stop = closing * float(p.response_s) + closing**2 / (2 * float(p.max_decel))
         if np.any(room < 0) or np.any(stop > room):
             return False
@@ -322,6 +323,10 @@ _state = st.tuples(
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(_state)
+# Found by a CI run: a drone 0.33 m outside the margin below a teammate, climbing at full
+# command; its own closing speed counted against half the room, instead of its half of the
+# pair's (what each drone's filter bounds), called it unsafe after the step.
+@example(([(0.0, 0.0, 3.0), (0.0, 0.0, 15.0), (0.0, 5.0, 12.0)], [(0.0, 0.0, 0.0)] * 3, [(0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.0)]))
 def test_states_inside_the_safe_set_stay_inside_after_a_step(sample):
     from hypothesis import assume
 
