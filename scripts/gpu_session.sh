@@ -4,12 +4,13 @@
 # env-step profile (PROFILE_IDS at PROFILE_WORLDS), the training-throughput benchmark (TRAIN_IDS, TRAIN_WORLDS,
 # TRAIN_ROLLOUTS, TRAIN_MINIBATCHES, TRAIN_EPOCHS), the simulator baselines (BASELINE_SIMS, with .wheels-baselines
 # carried too: scripts/baseline_wheels.sh), and a curriculum run (CURRICULUM=1; STAGES, LEARNER="k=v ...",
-# STAGE_LIMIT seconds, CHAIN=1 for a run per stage) with --preset full.
+# STAGE_LIMIT seconds, or per stage STAGE_LIMITS="s1_hover=80,s2_waypoint=40", CHAIN=1 for a run per stage) with --preset full.
 # Everything lands in $OUT. The run folder (.gpu-run/RUN_NAME, default .gpu-run/run, an ignored path, so it and the
 # XLA cache in .xla-cache survive between calls while the machine stays warm) comes back as run.tar.gz
 # without checkpoints; RESUME=1 continues it; FROM_RUN=<folder> lets a new run's stages start from another's.
 # Pass DEFONEOS_COMMIT=<sha> for the benchmark files: the device's copy of the tree may carry a stale .git.
 set -uo pipefail
+STAGE_LIMITS="${STAGE_LIMITS:-}"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 wheels=(.wheels-gpu/*.whl); [ -d .wheels-baselines ] && wheels+=(.wheels-baselines/*.whl)
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "${wheels[@]}" >/dev/null 2>&1 || { echo "wheel install failed"; exit 2; }
@@ -39,12 +40,18 @@ train_run() {  # run_dir from_run stages seconds (from_run and stages may be emp
   local args=(--curriculum curricula/counter-drone-v1.yaml --preset full --output "$1" --no-progress)
   [ -n "${3:-}" ] && args+=(--stages "$3")
   [ -n "${2:-}" ] && args+=(--from-run "$2")
-  [ -n "${STAGE_LIMIT:-}" ] && args+=(--stage-time-limit "$STAGE_LIMIT")
+  local limit="${STAGE_LIMIT:-}" kv
+  for kv in ${STAGE_LIMITS//,/ }; do [ "${kv%%=*}" = "${3:-}" ] && limit="${kv#*=}"; done
+  [ -n "$limit" ] && args+=(--stage-time-limit "$limit")
   [ "${RESUME:-0}" = 1 ] && args+=(--resume)
   for kv in ${LEARNER:-}; do args+=(--learner "$kv"); done
   mkdir -p "$(dirname "$1")"
   timeout "$4" python3 -m defoneos_mava.train "${args[@]}" >> "$OUT/train.log" 2>&1
   echo "train $1 exit: $?"
+}
+pack_runs() {  # the run folders made so far into $OUT/run.tar.gz (after every stage: a call cut short keeps what it finished)
+  local made=(); for r in "$@"; do [ -d ".gpu-run/$r" ] && made+=("$r"); done
+  [ "${#made[@]}" -gt 0 ] && tar -C .gpu-run -czf "$OUT/run.tar.gz" --exclude checkpoints --exclude tensorboard "${made[@]}"
 }
 if [ "${CURRICULUM:-0}" = 1 ]; then
   deadline=$((SECONDS + ${CURRICULUM_S:-420}))
@@ -53,14 +60,13 @@ if [ "${CURRICULUM:-0}" = 1 ]; then
     from="${FROM_RUN:-}"
     for stage in ${STAGES//,/ }; do
       left=$((deadline - SECONDS)); [ "$left" -le 30 ] && { echo "no time left for $stage"; break; }
-      train_run ".gpu-run/$stage" "$from" "$stage" "$left"; runs+=("$stage"); from=".gpu-run/$stage"
+      train_run ".gpu-run/$stage" "$from" "$stage" "$left"; runs+=("$stage"); from=".gpu-run/$stage"; pack_runs "${runs[@]}"
     done
   else
     run_dir=".gpu-run/${RUN_NAME:-run}"
     train_run "$run_dir" "${FROM_RUN:-}" "${STAGES:-}" "${CURRICULUM_S:-420}"; runs+=("$(basename "$run_dir")")
   fi
   grep -E "gate attempt|error|PASS|FAIL|report" "$OUT/train.log" | tail -n 30
-  made=(); for r in "${runs[@]}"; do [ -d ".gpu-run/$r" ] && made+=("$r"); done
-  [ "${#made[@]}" -gt 0 ] && tar -C .gpu-run -czf "$OUT/run.tar.gz" --exclude checkpoints --exclude tensorboard "${made[@]}"
+  pack_runs "${runs[@]}"
   ls -la "$OUT"
 fi
