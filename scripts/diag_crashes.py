@@ -10,7 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 import jax, jax.numpy as jnp, numpy as np
 from defoneos_mava.curriculum.schema import load_curriculum
-from defoneos_mava.curriculum.runner import _learner_config
+from defoneos_mava.curriculum.runner import _learner_config, checkpoint_template
 from defoneos_mava.curriculum.stage_env import build_stage_env
 from defoneos_mava.learn import checkpoint as ckpt
 from defoneos_mava.learn.mappo import make_learner, policy_mode
@@ -25,10 +25,8 @@ env, params = built.env, built.params
 if "--shield" in sys.argv:
     params = replace(params, shield=replace(params.shield, enabled=jnp.asarray(True)))
 learner = make_learner(_learner_config(info["preset"], stage, file, info["learner"]), env, params)
-template = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), jax.eval_shape(learner.init, jax.random.PRNGKey(0)))
-doc = ckpt.read_document(run_dir / "checkpoints" / "latest.npz")
-pool = [template.actor] * len(doc["pool"]["names"]) if doc.get("pool") else []
-tree, _ = ckpt.load(run_dir / "checkpoints" / "latest.npz", {"learner": template, "pool": pool})
+latest = run_dir / "checkpoints" / "latest.npz"
+tree, _ = ckpt.load(latest, checkpoint_template(learner, ckpt.read_document(latest)))
 actor = jax.tree_util.tree_map(jnp.asarray, tree["learner"].actor)
 n = env.n_agents
 

@@ -642,12 +642,18 @@ def _save_between_stages(ctx: RunContext, next_index: int) -> None:
         ckpt.save(ctx.options.output / "checkpoints" / "latest.npz", {}, doc)
 
 
-def _restore(ctx: RunContext, learner: Learner, doc: dict) -> tuple[LearnerState, SnapshotPool | None, StageProgress]:
+def checkpoint_template(learner: Learner, doc: dict) -> dict:
+    """The tree ``checkpoint.load`` reads a ``latest.npz`` with document ``doc`` into: the
+    learner state and the opponent pool's snapshots (host zeros of their shapes)."""
     template_state = jax.eval_shape(learner.init, jax.random.PRNGKey(0))
     template_state = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), template_state)
     pool_doc = doc.get("pool")
-    pool_template = [template_state.actor] * len(pool_doc["names"]) if pool_doc else []
-    tree = distributed.from_writer(lambda: ckpt.load(ctx.options.output / "checkpoints" / "latest.npz", {"learner": template_state, "pool": pool_template})[0])
+    return {"learner": template_state, "pool": [template_state.actor] * len(pool_doc["names"]) if pool_doc else []}
+
+
+def _restore(ctx: RunContext, learner: Learner, doc: dict) -> tuple[LearnerState, SnapshotPool | None, StageProgress]:
+    pool_doc = doc.get("pool")
+    tree = distributed.from_writer(lambda: ckpt.load(ctx.options.output / "checkpoints" / "latest.npz", checkpoint_template(learner, doc))[0])
     state = jax.tree_util.tree_map(jnp.asarray, tree["learner"]) if jax.process_count() == 1 else learner.place(tree["learner"])
     pool = None
     if pool_doc:
