@@ -4,13 +4,14 @@
 # airframe's crash speed (with the descent speed the tick before), each with its payload and
 # jamming state the tick before.
 # Usage: python3 scripts/diag_crashes.py RUN_DIR [EPISODES] [-v: every crash] [--shield: fly with
-# the safety shield on, docs/safety.md]
+# the safety shield on, docs/safety.md] [--actor=FILE: fly that stage or gate file's actor
+# (RUN/stages/<id>.npz, RUN/gates/<id>/attempt-<k>.npz) instead of the latest checkpoint's]
 import json, sys
 from dataclasses import replace
 from pathlib import Path
 import jax, jax.numpy as jnp, numpy as np
 from defoneos_mava.curriculum.schema import load_curriculum
-from defoneos_mava.curriculum.runner import _learner_config, checkpoint_template
+from defoneos_mava.curriculum.runner import _learner_config, checkpoint_template, stage_file_template
 from defoneos_mava.curriculum.stage_env import build_stage_env
 from defoneos_mava.learn import checkpoint as ckpt
 from defoneos_mava.learn.mappo import make_learner, policy_mode
@@ -25,9 +26,13 @@ env, params = built.env, built.params
 if "--shield" in sys.argv:
     params = replace(params, shield=replace(params.shield, enabled=jnp.asarray(True)))
 learner = make_learner(_learner_config(info["preset"], stage, file, info["learner"]), env, params)
-latest = run_dir / "checkpoints" / "latest.npz"
-tree, _ = ckpt.load(latest, checkpoint_template(learner, ckpt.read_document(latest)))
-actor = jax.tree_util.tree_map(jnp.asarray, tree["learner"].actor)
+actor_file = next((Path(a.removeprefix("--actor=")) for a in sys.argv if a.startswith("--actor=")), None)
+if actor_file is not None:
+    actor = ckpt.load(actor_file, stage_file_template(actor_file))[0]["actor"]
+else:
+    latest = run_dir / "checkpoints" / "latest.npz"
+    actor = ckpt.load(latest, checkpoint_template(learner, ckpt.read_document(latest)))[0]["learner"].actor
+actor = jax.tree_util.tree_map(jnp.asarray, actor)
 n = env.n_agents
 
 
@@ -77,3 +82,9 @@ if "-v" in sys.argv:
 if hasattr(final.task, "delivered"):  # payload-v0: how the carrying drones' episodes ended
     end = {k: np.asarray(getattr(final.task, k))[:, :n] & team for k in ("delivered", "lost", "carrying")}
     print("  at the end: " + ", ".join(f"{k} {int(v.sum())}" for k, v in end.items()) + f" of {int(team.sum()) * episodes} drones; episode ticks median {np.median(np.asarray(final.step)):.0f}")
+if hasattr(final.task, "false_positives"):  # search-v0: what a failed search lacked
+    found, fp, retasked = (np.asarray(getattr(final.task, k)) for k in ("found", "false_positives", "retasked"))
+    all_found = found.all(axis=1)
+    print(f"  at the end: all targets found {int(all_found.sum())}, a false positive {int((fp > 0).sum())} (both {int((all_found & (fp > 0)).sum())}), "
+          f"re-tasked {int(retasked.sum())} of {episodes} episodes; targets found per episode, mean {found.sum(1).mean():.2f} of {found.shape[1]}; "
+          f"episode ticks median {np.median(np.asarray(final.step)):.0f}")
