@@ -88,3 +88,9 @@ if hasattr(final.task, "false_positives"):  # search-v0: what a failed search la
     print(f"  at the end: all targets found {int(all_found.sum())}, a false positive {int((fp > 0).sum())} (both {int((all_found & (fp > 0)).sum())}), "
           f"re-tasked {int(retasked.sum())} of {episodes} episodes; targets found per episode, mean {found.sum(1).mean():.2f} of {found.shape[1]}; "
           f"episode ticks median {np.median(np.asarray(final.step)):.0f}")
+if hasattr(final.task, "hill_ticks"):  # contest: how blue's episodes ended (the gate's red is the scripted team)
+    hill, caps, won, lost = (np.asarray(getattr(final.task, k)) for k in ("hill_ticks", "captures", "won", "lost"))
+    hold = int(np.asarray(params.task.hold_ticks))
+    print(f"  at the end: won {int(won.sum())}, lost {int(lost.sum())} of {episodes}; red held the hill to the win in {int((hill[:, 1] >= hold).sum())}, "
+          f"blue in {int((hill[:, 0] >= hold).sum())}; captures by blue mean {caps[:, 0].mean():.2f}, by red {caps[:, 1].mean():.2f}; "
+          f"blue hill ticks median {np.median(hill[:, 0]):.0f}, red {np.median(hill[:, 1]):.0f}; episode ticks median {np.median(np.asarray(final.step)):.0f}")

@@ -11,6 +11,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pydantic
 import pytest
 
 from defoneos_mava.envs.registry import make
@@ -178,3 +179,34 @@ def test_selfplay_chunk_counts_each_snapshots_games():
     before = pool.ratings["learner"]
     pool.score(slots, np.array([[4, 0, 0], [4, 0, 0]]))  # the learner won everything
     assert pool.ratings["learner"] > before and pool.record["later"][0] == 4 * slots.count(1)
+
+
+def test_scripted_slots_are_flown_by_the_scripted_red_team_and_rated_as_it():
+    from defoneos_mava.learn.selfplay import SCRIPTED, SnapshotPool
+    from defoneos_mava.struct import replace
+
+    env, params = make("selfplay-v0")
+    params = replace(params, episode_ticks=jnp.int32(30))
+    pool = SnapshotPool.empty()
+    pool.add(jax.tree_util.tree_map(jnp.asarray, make_learner(TINY, env, params).init(jax.random.PRNGKey(0)).actor), "start")
+    assert pool.draw(4, (0, 6, 1), scripted=1)[-1] == SCRIPTED and pool.draw(2, (0, 6, 1), scripted=2) == [SCRIPTED, SCRIPTED]
+    # A red team that flies hard north-east: it changes the game wherever a snapshot flies red.
+    wild = jax.tree_util.tree_map(lambda a: a, pool.snapshots[0])
+    wild["layers"][-1]["b"] = jnp.full_like(wild["layers"][-1]["b"], 3.0)
+
+    def trained_against(scripted: int) -> list[list[jax.Array]]:
+        """The learner's actor after one chunk against the start snapshot, and against wild."""
+        config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "scripted_opponents": scripted, "rollout_len": 32, "updates_per_chunk": 1})
+        learner = make_learner(config, env, params)
+        state = learner.init(jax.random.PRNGKey(0))
+        stack = lambda actor: jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), actor)
+        return [jax.tree_util.tree_leaves(learner.update_chunk(replace(state, opponents=stack(red)))[0].actor) for red in (pool.snapshots[0], wild)]
+
+    same = lambda a, b: all(bool(jnp.array_equal(x, y)) for x, y in zip(a, b))
+    assert same(*trained_against(2))  # every group scripted: the snapshots are never flown
+    assert not same(*trained_against(1))  # group 0 still plays the snapshot
+
+    pool.score([0, SCRIPTED], np.array([[1, 0, 1], [0, 0, 3]]))
+    assert pool.record["scripted"] == [0, 0, 3] and pool.ratings["scripted"] > 1000.0 > pool.ratings["learner"]
+    with pytest.raises(pydantic.ValidationError, match="scripted_opponents"):
+        PPOConfig.model_validate({**TINY.model_dump(), "opponent_pool": 2, "scripted_opponents": 3})

@@ -249,7 +249,7 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
         prog = StageProgress(budget=stage.episodes)
         if pool is not None:
             pool.add(state.actor, "start")
-            prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, 0))
+            prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, 0), config.scripted_opponents)
         state = learner.place(replace(state, opponents=pool.stacked(prog.opponents)) if pool is not None else state)
 
     prog.wall_s += time.perf_counter() - setup_started  # building, compiling init, transfer
@@ -440,7 +440,7 @@ def _selfplay_bookkeeping(ctx: RunContext, index: int, prog: StageProgress, pool
     pool.score(prog.opponents, np.asarray(m["outcomes"]))
     if prog.chunk % SNAPSHOT_EVERY == 0:
         pool.add(state.actor, f"chunk{prog.chunk}")
-    prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, prog.chunk))
+    prog.opponents = pool.draw(config.opponent_pool, (ctx.seed, index, prog.chunk), config.scripted_opponents)
     ctx.log.write({"kind": "elo", "chunk": prog.chunk, **pool.document()}, ctx.tb_step, {"selfplay/learner_elo": pool.ratings["learner"]})
 
 

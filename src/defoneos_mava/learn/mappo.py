@@ -62,12 +62,17 @@ class PPOConfig(pydantic.BaseModel):
     restart_exploration: bool = True
     value_norm: bool = True
     reward_scale: float = pydantic.Field(1.0, gt=0)
-    opponent_pool: int = pydantic.Field(4, ge=1)  # snapshots played at once in self-play
+    opponent_pool: int = pydantic.Field(4, ge=1)  # opponents played at once in self-play, one world group each
+    # Of those, the world groups flown by the family's scripted red team (the gate's opponent)
+    # instead of a snapshot; the rest play snapshots of the learner (learn/selfplay.py).
+    scripted_opponents: int = pydantic.Field(1, ge=0)
 
     @pydantic.model_validator(mode="after")
     def _shapes_divide(self) -> "PPOConfig":
         if (self.num_worlds * self.rollout_len) % self.minibatches:
             raise ValueError(f"num_worlds x rollout_len ({self.num_worlds * self.rollout_len}) must divide into {self.minibatches} minibatches")
+        if self.scripted_opponents > self.opponent_pool:
+            raise ValueError(f"scripted_opponents ({self.scripted_opponents}) cannot exceed opponent_pool ({self.opponent_pool})")
         return self
 
 
@@ -202,12 +207,19 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
     mirror_view = getattr(env.task, "mirror_view", lambda v: v)
     mirror_actions = getattr(env.task, "mirror_actions", lambda a: a)
 
-    def red_actions(opponents: Any, view: jax.Array, key: jax.Array) -> jax.Array:
-        """(W, M, 4): snapshot p flies the red team of world group p."""
-        x = actor_inputs(mirror_view(view), 0 if hasattr(env.task, "mirror_view") else 1).reshape(pool, c.num_worlds // pool, m, actor_size)
+    # World group p (worlds p W/P to (p + 1) W/P) plays slot p; the last scripted_opponents slots
+    # are the scripted red team (SnapshotPool.draw puts them there).
+    scripted_world = np.arange(c.num_worlds) // max(c.num_worlds // max(pool, 1), 1) >= pool - c.scripted_opponents
+
+    def red_actions(opponents: Any, envs: EnvState, key: jax.Array) -> jax.Array:
+        """(W, M, 4): snapshot p flies the red team of world group p, the scripted team its own."""
+        x = actor_inputs(mirror_view(envs.opponent_obs), 0 if hasattr(env.task, "mirror_view") else 1).reshape(pool, c.num_worlds // pool, m, actor_size)
         mean = jax.vmap(nets.actor_mean)(opponents, x)
         _, action, _ = dist.sample(key, mean, opponents["log_std"][:, None, None, :])
-        return mirror_actions(action.reshape(c.num_worlds, m, nets.ACTION_DIM))
+        action = mirror_actions(action.reshape(c.num_worlds, m, nets.ACTION_DIM))
+        if not c.scripted_opponents:
+            return action
+        return jnp.where(jnp.asarray(scripted_world)[:, None, None], jax.vmap(env.task.adversary_policy)(envs), action)
 
     # -- init --------------------------------------------------------------------------------
 
@@ -245,7 +257,7 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             u, action, log_prob = dist.sample(k_act, mean, state.actor["log_std"])
             value = denormalise(state.value_norm, normalised_value(state.critic, view, glob))
             if selfplay:
-                red = red_actions(state.opponents, envs.opponent_obs, k_red)
+                red = red_actions(state.opponents, envs, k_red)
                 nxt = auto.step_batch(envs, action, red)
             else:
                 nxt = auto.step_batch(envs, action)

@@ -4,7 +4,9 @@ The learner plays frozen snapshots of itself. Every ``snapshot_every`` chunks th
 is frozen into the history (bounded; the oldest beyond the bound drop out, except the first).
 Each chunk the pool's P slots are filled with the latest snapshot and P - 1 drawn uniformly from
 the history by a generator seeded from (run seed, stage, chunk), so the draw is the same after a
-resume. Ratings use the logistic Elo expectation; a chunk's games against one snapshot count as
+resume. The last ``scripted`` slots are the family's scripted red team instead (``SCRIPTED``): a
+fixed opponent, the one the stage's gate flies against, so the learner cannot drift into beating
+only its own past selves, and its rating against that team is the gate's forecast. Ratings use the logistic Elo expectation; a chunk's games against one snapshot count as
 one match scored by the learner's points fraction (wins + draws / 2 over games), so the step
 size does not grow with the number of worlds.
 """
@@ -19,6 +21,8 @@ import numpy as np
 
 ELO_START = 1000.0
 ELO_K = 16.0
+SCRIPTED = -1  # a slot index: the scripted red team flies this world group
+SCRIPTED_NAME = "scripted"
 
 
 @dataclasses.dataclass
@@ -41,24 +45,33 @@ class SnapshotPool:
         if len(self.snapshots) > self.capacity:  # keep the first (the stage's starting policy)
             del self.snapshots[1], self.names[1]
 
-    def draw(self, slots: int, seed: tuple[int, ...]) -> list[int]:
-        """Indices into ``snapshots`` for the P slots: the latest, then uniform draws."""
+    def draw(self, slots: int, seed: tuple[int, ...], scripted: int = 0) -> list[int]:
+        """Indices into ``snapshots`` for the P slots: the latest, then uniform draws, then
+        ``scripted`` slots of ``SCRIPTED``."""
         rng = np.random.default_rng(list(seed))
         latest = len(self.snapshots) - 1
-        return [latest] + [int(i) for i in rng.integers(0, len(self.snapshots), size=slots - 1)]
+        flown = slots - scripted
+        drawn = [latest] + [int(i) for i in rng.integers(0, len(self.snapshots), size=flown - 1)] if flown else []
+        return drawn + [SCRIPTED] * scripted
 
     def stacked(self, indices: list[int]) -> dict:
-        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[self.snapshots[i] for i in indices])
+        """The slots' actors stacked (P, ...); a scripted slot holds the latest snapshot's, unused."""
+        latest = len(self.snapshots) - 1
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[self.snapshots[latest if i == SCRIPTED else i] for i in indices])
+
+    def name_of(self, index: int) -> str:
+        return SCRIPTED_NAME if index == SCRIPTED else self.names[index]
 
     def score(self, indices: list[int], outcomes: np.ndarray) -> None:
-        """``outcomes`` (P, 3): the learner's wins, draws, losses against each slot's snapshot."""
+        """``outcomes`` (P, 3): the learner's wins, draws, losses against each slot's opponent."""
         for slot, idx in enumerate(indices):
             wins, draws, losses = (int(x) for x in outcomes[slot])
             games = wins + draws + losses
             if games == 0:
                 continue
-            name = self.names[idx]
-            rec = self.record[name]
+            name = self.name_of(idx)
+            self.ratings.setdefault(name, ELO_START)
+            rec = self.record.setdefault(name, [0, 0, 0])
             rec[0] += wins
             rec[1] += draws
             rec[2] += losses
