@@ -69,12 +69,11 @@ data:
         success_threshold: 0.65
         eval_episodes: 500
         init_from: s5_payload
-        # Measured on an H100 (benchmarks/curriculum-h100-c9be45a): unshielded, blue crashed about
-        # 0.7 drones an episode, and a blue crash loses the contest; 0/500 at every gate. With the
-        # shield the same policy's 64 episodes had no crash. A quarter of the worlds play the
-        # scripted red team (learner scripted_opponents, 1 of opponent_pool 4 by default).
-        overrides:
-          env: {shield.enabled: true}
+        # Measured (benchmarks/curriculum-h100-c9be45a, README): trained against its own snapshots
+        # alone, blue won none of 500 gate episodes against the scripted red team, so a quarter of
+        # the worlds now play that team (learner scripted_opponents, 1 of opponent_pool 4 by
+        # default). The shield stays off here: it took the scripted blue team from 63 to 15 wins
+        # of 64 against the same red, so no policy could reach this gate with it.
       - id: s7_bvr
         env: bvr-v0
         description: 16v16 beyond visual range, identification before capture, ROE hard stops.
@@ -82,7 +81,5 @@ data:
         success_threshold: 0.60
         eval_episodes: 500
         init_from: s6_selfplay
-        overrides:
-          env: {shield.enabled: true}  # as S6; it also interlocks blue's captures until identification
         bft_council: required   # quorum of reviewers before export
         sigil_per_episode: 100  # the brochure's name for audit_every
