@@ -158,55 +158,42 @@ def test_ippo_critic_sees_only_the_agents_own_observation():
     assert bool(metrics["finite"])
 
 
-def test_selfplay_chunk_counts_each_snapshots_games():
-    from defoneos_mava.learn.selfplay import SnapshotPool
-    from defoneos_mava.struct import replace
-
-    env, params = make("selfplay-v0")
-    params = replace(params, episode_ticks=jnp.int32(30))
-    config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "rollout_len": 32, "updates_per_chunk": 1})
-    learner = make_learner(config, env, params)
-    state = learner.init(jax.random.PRNGKey(0))
-    pool = SnapshotPool.empty()
-    pool.add(state.actor, "start")
-    pool.add(jax.tree_util.tree_map(lambda a: a + 0.01, state.actor), "later")
-    slots = pool.draw(2, (0, 5, 1))
-    assert slots[0] == 1 and slots == pool.draw(2, (0, 5, 1))  # the latest first; the draw is seeded
-    state = replace(state, opponents=pool.stacked(slots))
-    state, m = learner.update_chunk(state)
-    outcomes = np.asarray(m["outcomes"])
-    assert outcomes.shape == (2, 3) and outcomes.sum() == float(m["episodes"]) > 0
-    before = pool.ratings["learner"]
-    pool.score(slots, np.array([[4, 0, 0], [4, 0, 0]]))  # the learner won everything
-    assert pool.ratings["learner"] > before and pool.record["later"][0] == 4 * slots.count(1)
-
-
-def test_scripted_slots_are_flown_by_the_scripted_red_team_and_rated_as_it():
+def test_selfplay_chunk_counts_each_opponents_games_and_the_scripted_slot_is_the_scripted_team():
     from defoneos_mava.learn.selfplay import SCRIPTED, SnapshotPool
     from defoneos_mava.struct import replace
 
     env, params = make("selfplay-v0")
     params = replace(params, episode_ticks=jnp.int32(30))
+
+    def learner_with(scripted: int):
+        config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "scripted_opponents": scripted, "rollout_len": 32, "updates_per_chunk": 1})
+        return make_learner(config, env, params)
+
+    learner = learner_with(1)  # group 0 plays a snapshot, group 1 the scripted red team
+    state = learner.init(jax.random.PRNGKey(0))
     pool = SnapshotPool.empty()
-    pool.add(jax.tree_util.tree_map(jnp.asarray, make_learner(TINY, env, params).init(jax.random.PRNGKey(0)).actor), "start")
-    assert pool.draw(4, (0, 6, 1), scripted=1)[-1] == SCRIPTED and pool.draw(2, (0, 6, 1), scripted=2) == [SCRIPTED, SCRIPTED]
-    # A red team that flies hard north-east: it changes the game wherever a snapshot flies red.
+    pool.add(state.actor, "start")
+    pool.add(jax.tree_util.tree_map(lambda a: a + 0.01, state.actor), "later")
+    slots = pool.draw(2, (0, 5, 1), scripted=1)
+    assert slots == [1, SCRIPTED] and pool.draw(3, (0, 5, 1)) == pool.draw(3, (0, 5, 1))  # the latest first, the scripted team last; seeded
+    assert pool.draw(2, (0, 5, 1), scripted=2) == [SCRIPTED, SCRIPTED]
+    _, m = learner.update_chunk(replace(state, opponents=pool.stacked(slots)))
+    outcomes = np.asarray(m["outcomes"])
+    assert outcomes.shape == (2, 3) and outcomes.sum() == float(m["episodes"]) > 0
+
+    # A red actor that flies hard north-east changes the game wherever a snapshot flies red.
     wild = jax.tree_util.tree_map(lambda a: a, pool.snapshots[0])
     wild["layers"][-1]["b"] = jnp.full_like(wild["layers"][-1]["b"], 3.0)
+    stack = lambda actor: jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), actor)
+    same = lambda a, b: all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    trained = lambda lrn, red: lrn.update_chunk(replace(state, opponents=stack(red)))[0].actor
+    assert not same(trained(learner, pool.snapshots[0]), trained(learner, wild))  # group 0 flies the snapshot
+    all_scripted = learner_with(2)
+    assert same(trained(all_scripted, pool.snapshots[0]), trained(all_scripted, wild))  # no group flies it
 
-    def trained_against(scripted: int) -> list[list[jax.Array]]:
-        """The learner's actor after one chunk against the start snapshot, and against wild."""
-        config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "scripted_opponents": scripted, "rollout_len": 32, "updates_per_chunk": 1})
-        learner = make_learner(config, env, params)
-        state = learner.init(jax.random.PRNGKey(0))
-        stack = lambda actor: jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), actor)
-        return [jax.tree_util.tree_leaves(learner.update_chunk(replace(state, opponents=stack(red)))[0].actor) for red in (pool.snapshots[0], wild)]
-
-    same = lambda a, b: all(bool(jnp.array_equal(x, y)) for x, y in zip(a, b))
-    assert same(*trained_against(2))  # every group scripted: the snapshots are never flown
-    assert not same(*trained_against(1))  # group 0 still plays the snapshot
-
-    pool.score([0, SCRIPTED], np.array([[1, 0, 1], [0, 0, 3]]))
-    assert pool.record["scripted"] == [0, 0, 3] and pool.ratings["scripted"] > 1000.0 > pool.ratings["learner"]
+    before = pool.ratings["learner"]
+    pool.score(slots, np.array([[4, 0, 0], [0, 0, 3]]))  # won everything against "later", lost to the scripted team
+    assert pool.record["later"] == [4, 0, 0] and pool.record["scripted"] == [0, 0, 3]
+    assert pool.ratings["scripted"] > 1000.0 and pool.ratings["later"] < 1000.0 and pool.ratings["learner"] != before
     with pytest.raises(pydantic.ValidationError, match="scripted_opponents"):
         PPOConfig.model_validate({**TINY.model_dump(), "opponent_pool": 2, "scripted_opponents": 3})

@@ -6,9 +6,10 @@ Each chunk the pool's P slots are filled with the latest snapshot and P - 1 draw
 the history by a generator seeded from (run seed, stage, chunk), so the draw is the same after a
 resume. The last ``scripted`` slots are the family's scripted red team instead (``SCRIPTED``): a
 fixed opponent, the one the stage's gate flies against, so the learner cannot drift into beating
-only its own past selves, and its rating against that team is the gate's forecast. Ratings use the logistic Elo expectation; a chunk's games against one snapshot count as
-one match scored by the learner's points fraction (wins + draws / 2 over games), so the step
-size does not grow with the number of worlds.
+only its own past selves, and its record against that team forecasts the gate. Ratings use the
+logistic Elo expectation; a chunk's games against one opponent count as one match scored by the
+learner's points fraction (wins + draws / 2 over games), so the step size does not grow with the
+number of worlds.
 """
 
 from __future__ import annotations
