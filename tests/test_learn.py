@@ -192,8 +192,10 @@ def test_selfplay_chunk_counts_each_opponents_games_and_the_scripted_slot_is_the
     assert same(trained(all_scripted, pool.snapshots[0]), trained(all_scripted, wild))  # no group flies it
 
     before = pool.ratings["learner"]
-    pool.score(slots, np.array([[4, 0, 0], [0, 0, 3]]))  # won everything against "later", lost to the scripted team
-    assert pool.record["later"] == [4, 0, 0] and pool.record["scripted"] == [0, 0, 3]
-    assert pool.ratings["scripted"] > 1000.0 and pool.ratings["later"] < 1000.0 and pool.ratings["learner"] != before
+    pool.score(slots[:1], np.array([[4, 0, 0]]))  # the learner won everything against "later"
+    assert pool.ratings["learner"] > before and pool.record["later"] == [4, 0, 0] and pool.ratings["later"] < 1000.0
+    winner = pool.ratings["learner"]
+    pool.score(slots[1:], np.array([[0, 0, 3]]))  # and lost everything against the scripted team
+    assert pool.ratings["learner"] < winner and pool.record["scripted"] == [0, 0, 3] and pool.ratings["scripted"] > 1000.0
     with pytest.raises(pydantic.ValidationError, match="scripted_opponents"):
         PPOConfig.model_validate({**TINY.model_dump(), "opponent_pool": 2, "scripted_opponents": 3})

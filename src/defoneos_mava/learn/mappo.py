@@ -207,18 +207,17 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
     mirror_view = getattr(env.task, "mirror_view", lambda v: v)
     mirror_actions = getattr(env.task, "mirror_actions", lambda a: a)
 
-    # World group p (worlds p W/P to (p + 1) W/P) plays slot p; the last scripted_opponents slots
-    # are the scripted red team (SnapshotPool.draw puts them there).
-    scripted_world = np.arange(c.num_worlds) // max(c.num_worlds // max(pool, 1), 1) >= pool - c.scripted_opponents
-
     def red_actions(opponents: Any, envs: EnvState, key: jax.Array) -> jax.Array:
-        """(W, M, 4): snapshot p flies the red team of world group p, the scripted team its own."""
+        """(W, M, 4): snapshot p flies the red team of world group p (worlds p W/P to
+        (p + 1) W/P); the last scripted_opponents groups fly the scripted team (SnapshotPool.draw
+        puts the scripted slots last)."""
         x = actor_inputs(mirror_view(envs.opponent_obs), 0 if hasattr(env.task, "mirror_view") else 1).reshape(pool, c.num_worlds // pool, m, actor_size)
         mean = jax.vmap(nets.actor_mean)(opponents, x)
         _, action, _ = dist.sample(key, mean, opponents["log_std"][:, None, None, :])
         action = mirror_actions(action.reshape(c.num_worlds, m, nets.ACTION_DIM))
         if not c.scripted_opponents:
             return action
+        scripted_world = np.arange(c.num_worlds) // (c.num_worlds // pool) >= pool - c.scripted_opponents
         return jnp.where(jnp.asarray(scripted_world)[:, None, None], jax.vmap(env.task.adversary_policy)(envs), action)
 
     # -- init --------------------------------------------------------------------------------
