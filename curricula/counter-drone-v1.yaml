@@ -39,6 +39,11 @@ stages:
     # the end also needs a longer horizon than 0.99 (5 s) gives.
     overrides:
       learner: {learning_rate: 3.0e-4, ent_coef: 0.005, gamma: 0.995}
+    # Measured on an H100 (benchmarks/curriculum-h100-c9be45a, README): after its peak the policy
+    # drifted above the identification altitude in transit and declared decoys (27 of 32 of the
+    # last actor's episodes), although one false positive fails the mission: the search profile
+    # charged it -20 and the drift -3 a second against a return near 900.
+    rewards: {false_positive: -100, identification_altitude: -20}
   - id: s5_payload
     env: payload-v0
     description: Eight-drone payload delivery against scripted red interceptors, EW jamming, GPS spoofing.

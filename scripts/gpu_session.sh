@@ -6,8 +6,8 @@
 # carried too: scripts/baseline_wheels.sh), and a curriculum run (CURRICULUM=1; STAGES, LEARNER="k=v ...",
 # STAGE_LIMIT seconds, or per stage STAGE_LIMITS="s1_hover=80,s2_waypoint=40", CHAIN=1 for a run per stage) with --preset full.
 # Everything lands in $OUT. The run folder (.gpu-run/RUN_NAME, default .gpu-run/run, an ignored path, so it and the
-# XLA cache in .xla-cache survive between calls while the machine stays warm) comes back as run.tar.gz
-# without checkpoints; RESUME=1 continues it; FROM_RUN=<folder> lets a new run's stages start from another's.
+# XLA cache in .xla-cache survive between calls while the machine stays warm) comes back as run.tar.gz (without
+# checkpoints, TensorBoard files and audit logs, which would pass the 16 MiB a returned file may hold); RESUME=1 continues it; FROM_RUN=<folder> lets a new run's stages start from another's.
 # Pass DEFONEOS_COMMIT=<sha> for the benchmark files: the device's copy of the tree may carry a stale .git.
 set -uo pipefail
 STAGE_LIMITS="${STAGE_LIMITS:-}"
@@ -51,7 +51,7 @@ train_run() {  # run_dir from_run stages seconds (from_run and stages may be emp
 }
 pack_runs() {  # the run folders made so far into $OUT/run.tar.gz (after every stage: a call cut short keeps what it finished)
   local made=(); for r in "$@"; do [ -d ".gpu-run/$r" ] && made+=("$r"); done
-  [ "${#made[@]}" -gt 0 ] && tar -C .gpu-run -czf "$OUT/run.tar.gz" --exclude checkpoints --exclude tensorboard "${made[@]}"
+  [ "${#made[@]}" -gt 0 ] && tar -C .gpu-run -czf "$OUT/run.tar.gz" --exclude checkpoints --exclude tensorboard --exclude audit "${made[@]}"
 }
 if [ "${CURRICULUM:-0}" = 1 ]; then
   deadline=$((SECONDS + ${CURRICULUM_S:-420}))
