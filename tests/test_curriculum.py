@@ -4,6 +4,7 @@ resumes to bit-identical parameters."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -118,6 +119,34 @@ def test_gate_rounds_are_judged_one_by_one():
     # letting early failures outweigh a policy that now succeeds.
     assert _gate_due(StageProgress(window_episodes=9000, window_successes=900), stage, config) is None
     assert _gate_due(StageProgress(window_episodes=100, window_successes=50, attempts=1), stage, config) is False  # rounds double
+
+
+def test_the_end_of_the_budget_reuses_an_attempt_on_the_same_actor(monkeypatch):
+    # Seen on an H200: a round's attempt on the chunk that also ended the budget was followed by a
+    # second attempt on the same actor (new seeds, a second draw at passing, and the time again).
+    from defoneos_mava.curriculum import runner
+
+    flown = []
+
+    def attempt(ctx, stage, prog, *rest):
+        flown.append(prog.chunk)
+        gate = judge(np.ones(10, bool), np.ones(10), np.full(10, 60.0), np.zeros(10), np.zeros(10), threshold=0.99, agents=1)
+        prog.attempts += 1
+        prog.last_gate, prog.last_gate_chunk = dataclasses.asdict(gate), prog.chunk
+        return gate
+
+    monkeypatch.setattr(runner, "_attempt_gate", attempt)
+    prog = runner.StageProgress(chunk=7)
+    first = runner._gate_now(None, None, prog, *([None] * 6))
+    assert flown == [7] and not first.passed
+    again = runner._gate_now(None, None, prog, *([None] * 6))  # no chunk since: the same verdict, not a new flight
+    assert flown == [7] and again == first and prog.attempts == 1
+    prog.chunk += 1
+    runner._gate_now(None, None, prog, *([None] * 6))  # trained since: a new attempt
+    assert flown == [7, 8] and prog.attempts == 2
+    # The verdict survives a checkpoint: a run resumed at that chunk reuses it as well.
+    restored = runner.StageProgress(**json.loads(json.dumps(dataclasses.asdict(prog))))
+    assert runner._gate_now(None, None, restored, *([None] * 6)) == first and flown == [7, 8]
 
 
 # -- runs -------------------------------------------------------------------------------------------

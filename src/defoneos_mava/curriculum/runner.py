@@ -115,6 +115,8 @@ class StageProgress:
     stopped_by: str = ""  # what ended training: "gate", "budget" or "time limit"
     world_steps: int = 0
     opponents: list[int] = dataclasses.field(default_factory=list)
+    last_gate: dict | None = None  # the latest attempt's GateResult, and the chunk whose actor it judged
+    last_gate_chunk: int = -1
 
 
 @dataclasses.dataclass
@@ -259,11 +261,11 @@ def run_stage(ctx: RunContext, stages: list[Stage], index: int, resume_doc: dict
         task = bar.add_task(stage.id, total=prog.budget, completed=prog.episodes, stage=stage.id, updates=0, rate="-", success="-")
         while True:
             if _out_of_time(prog, opts):
-                gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
+                gate = _gate_now(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
                 prog.stopped_by = "gate" if gate.passed else "time limit"
                 break
             if prog.episodes >= prog.budget:
-                gate = _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
+                gate = _gate_now(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
                 if gate.passed or prog.phase == "extra":
                     prog.stopped_by = "gate" if gate.passed else "budget"
                     break
@@ -361,6 +363,15 @@ def gate_actor_file(run_dir: Path, stage_id: str, attempt: int) -> Path:
     return run_dir / "gates" / stage_id / f"attempt-{attempt}.npz"
 
 
+def _gate_now(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, env_params, state: LearnerState, stage_key: jax.Array, agents: int, audit: StageAudit) -> GateResult:
+    """The gate's verdict on the actor as it stands at the end of the budget or the time limit:
+    the last attempt's when no chunk has trained since it. Flying the same actor again on new
+    seeds would only cost the evaluation's time and give it a second draw at passing."""
+    if prog.last_gate is not None and prog.last_gate_chunk == prog.chunk:
+        return GateResult(**prog.last_gate)
+    return _attempt_gate(ctx, stage, prog, evaluate, env_params, state, stage_key, agents, audit)
+
+
 def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, env_params, state: LearnerState, stage_key: jax.Array, agents: int, audit: StageAudit) -> GateResult:
     t0 = time.perf_counter()
     stage_index = [s.id for s in ctx.curriculum.stages].index(stage.id)
@@ -377,6 +388,7 @@ def _attempt_gate(ctx: RunContext, stage: Stage, prog: StageProgress, evaluate, 
     attempt_key = prog.attempts
     prog.attempts += 1
     prog.window_episodes = prog.window_successes = 0
+    prog.last_gate, prog.last_gate_chunk = dataclasses.asdict(gate), prog.chunk
     networks = _networks(state)
     if ctx.writer:
         _record_gate(ctx, stage, prog, audit, gate, ev, networks, env_params, stage_index, attempt_key)
