@@ -175,6 +175,7 @@ def test_bad_learner_flags_fail_before_the_run_folder_exists(tmp_path):
         assert not (tmp_path / "run").exists(), flags
 
 
+@pytest.mark.slow  # its learner sizes compile programs no other test shares (154 s of a CI run)
 def test_stage_time_limit_takes_the_gate_and_stops_clearly(tmp_path):
     # A budget no test could train through: the time limit ends the stage after its first chunk.
     cur = tiny_curriculum(tmp_path, "name: t\nstages:\n" + hover_stage("s1", episodes=10**9, threshold=1.0) + hover_stage("s2", init_from="s1"))

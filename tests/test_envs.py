@@ -14,7 +14,7 @@ import pytest
 from defoneos_mava.envs import observations as obs
 from defoneos_mava.envs.core import AutoReset
 from defoneos_mava.envs.registry import REGISTRY, make
-from defoneos_mava.envs.rollout import run_episodes, scripted, uniform_random
+from defoneos_mava.envs.rollout import run_batch, run_episodes, scripted, uniform_random
 from defoneos_mava.errors import UserError
 from defoneos_mava.struct import replace
 
@@ -32,8 +32,13 @@ HEAVY_BASELINES = {"selfplay-v0", "payload-v0", "patrol-v0", "search-v0", "bvr-v
 @pytest.mark.parametrize("env_id", [pytest.param(i, marks=pytest.mark.slow) if i in HEAVY_BASELINES else i for i in sorted(REGISTRY)])
 def test_scripted_baseline_succeeds_and_random_does_not(env_id):
     env, params = make(env_id)
-    good = run_episodes(env, params, scripted(env), jax.random.PRNGKey(1), EPISODES)
-    bad = run_episodes(env, params, uniform_random(env), jax.random.PRNGKey(2), EPISODES)
+    # Both policies in one program, the choice passed as data: compiling the whole episode is most
+    # of this test's time, and this compiles it once. Episode i of a run is keyed as run_episodes
+    # keys it (fold_in(key, i)), so these are the same episodes it flies.
+    ticks = int(params.episode_ticks)
+    fly = jax.jit(lambda p, keys, use_scripted: run_batch(env, p, lambda s, k: jnp.where(use_scripted, scripted(env)(s, k), uniform_random(env)(s, k)), keys, ticks))
+    keyed = lambda seed: jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(EPISODES))
+    good, bad = fly(params, keyed(1), True), fly(params, keyed(2), False)
     good_rate, bad_rate = float(good.success.mean()), float(bad.success.mean())
     assert good_rate >= 0.9, (env_id, good_rate)
     assert bad_rate <= 0.1, (env_id, bad_rate)
