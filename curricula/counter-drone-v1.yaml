@@ -37,8 +37,11 @@ stages:
     # Measured on the CPU (README, "The curriculum on this CPU"): with the preset's 1e-3 and no
     # entropy bonus the policy peaked and then forgot; a 60 s search whose success comes at
     # the end also needs a longer horizon than 0.99 (5 s) gives.
+    # From S4 on, each stage is kickstarted by its family's scripted pilot (learner teacher_coef,
+    # docs/training.md): on the CPU, S5 from fresh networks went from 1 success of 500 at its
+    # gate without it to 423 of 500 with it (README, "Kickstarting").
     overrides:
-      learner: {learning_rate: 3.0e-4, ent_coef: 0.005, gamma: 0.995}
+      learner: {learning_rate: 3.0e-4, ent_coef: 0.005, gamma: 0.995, teacher_coef: 1.0, teacher_updates: 400}
     # Measured on an H100 (benchmarks/curriculum-h100-c9be45a, README): after its peak the policy
     # drifted above the identification altitude in transit and declared decoys (27 of 32 of the
     # last actor's episodes), although one false positive fails the mission: the search profile
@@ -56,6 +59,7 @@ stages:
     # crash ends the episode for the team); with it, none, and red's captures are what is left.
     overrides:
       env: {shield.enabled: true}
+      learner: {teacher_coef: 1.0, teacher_updates: 400}
   - id: s6_selfplay
     env: selfplay-v0
     description: 8v8 self-play against frozen snapshots; gated against the scripted red team.
@@ -68,6 +72,8 @@ stages:
     # the worlds now play that team (learner scripted_opponents, 1 of opponent_pool 4 by
     # default). The shield stays off here: it took the scripted blue team from 63 to 15 wins
     # of 64 against the same red, so no policy could reach this gate with it.
+    overrides:
+      learner: {teacher_coef: 1.0, teacher_updates: 400}
   - id: s7_bvr
     env: bvr-v0
     description: 16v16 beyond visual range, identification before capture, ROE hard stops.
@@ -75,5 +81,7 @@ stages:
     success_threshold: 0.60
     eval_episodes: 500
     init_from: s6_selfplay
+    overrides:
+      learner: {teacher_coef: 1.0, teacher_updates: 400}
     bft_council: required   # quorum of reviewers before export
     sigil_per_episode: 100  # the brochure's name for audit_every

@@ -199,3 +199,32 @@ def test_selfplay_chunk_counts_each_opponents_games_and_the_scripted_slot_is_the
     assert pool.ratings["learner"] < winner and pool.record["scripted"] == [0, 0, 3] and pool.ratings["scripted"] > 1000.0
     with pytest.raises(pydantic.ValidationError, match="scripted_opponents"):
         PPOConfig.model_validate({**TINY.model_dump(), "opponent_pool": 2, "scripted_opponents": 3})
+
+
+def test_kickstarting_pulls_the_policy_towards_the_scripted_pilot_and_then_lets_go():
+    from defoneos_mava.learn.mappo import policy_mode
+
+    env, params = make("waypoint-v0")
+    config = TINY.model_copy(update={"learning_rate": 3e-3, "updates_per_chunk": 4, "teacher_coef": 5.0, "teacher_updates": 8})
+    states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(7), 64), params)
+    pilot = jnp.clip(jax.vmap(env.task.scripted_policy)(states), -1.0, 1.0)
+
+    def gap(actor: dict) -> float:  # mean squared distance of the deterministic action from the pilot's
+        return float(jnp.mean(jnp.sum((jax.vmap(lambda s: policy_mode(actor, s.obs.agents_view))(states) - pilot) ** 2, axis=-1)))
+
+    learner = make_learner(config, env, params)
+    state = learner.init(jax.random.PRNGKey(0))
+    start = gap(state.actor)
+    weights = []
+    for chunk in range(3):
+        state, metrics = learner.update_chunk(state)
+        weights.append(float(metrics["teacher_weight"]))
+        if chunk == 0:
+            taught = gap(state.actor)
+            assert float(metrics["teacher_loss"]) > 0.0
+    untaught = make_learner(config.model_copy(update={"teacher_coef": 0.0}), env, params)
+    alone = gap(untaught.update_chunk(untaught.init(jax.random.PRNGKey(0)))[0].actor)
+    assert taught < 0.75 * start and taught < 0.5 * alone, (start, taught, alone)
+    # The weight falls linearly from teacher_coef: updates 0-3 average 5 x (1 - 1.5 / 8), and
+    # from update 8 on the learner is on its own.
+    np.testing.assert_allclose(weights, [5.0 * (1 - 1.5 / 8), 5.0 * (1 - 5.5 / 8), 0.0], rtol=1e-6)

@@ -21,7 +21,7 @@ from tensorboardX import SummaryWriter  # noqa: E402
 
 from ..errors import UserError, exit_on_user_error  # noqa: E402
 from ..learn.checkpoint import atomic_write_bytes  # noqa: E402
-from .report_html import write_html_report  # noqa: E402
+from .report_html import kickstart_note, write_html_report  # noqa: E402
 
 
 class MetricsLog:
@@ -159,6 +159,8 @@ def write_report(run_dir: Path, run: dict, results: list[dict]) -> Path:
     ]
     for r in results:
         lines += [f"## {r['id']}", "", r.get("note", ""), ""]
+        if kick := kickstart_note(r.get("learner") or {}):
+            lines += [kick, ""]
         if r.get("peak_device_memory_bytes"):
             lines += [f"Peak device memory by the end of this stage: {r['peak_device_memory_bytes'] / 2**30:.2f} GiB (the process's peak over its devices).", ""]
         lines += [f"![{r['id']} learning curve](plots/curve_{r['id']}.png)", ""]

@@ -63,6 +63,18 @@ class CouncilStatus:
     notes: tuple[str, ...] = ()
 
 
+def kickstart_note(learner: dict) -> str:
+    """What a reader of the report must know when the stage's loss was also pulled towards the
+    family's scripted pilot (``PPOConfig.teacher_coef``), else ''."""
+    coef = float(learner.get("teacher_coef", 0.0))
+    if coef <= 0:
+        return ""
+    return (
+        f"Kickstarted: the actor's loss also pulled its deterministic action towards the family's scripted pilot's, "
+        f"with a weight of {coef:g} falling linearly to 0 over {int(learner['teacher_updates'])} updates. "
+        "The gate flew the learned actor alone."
+    )
+
 def audit_status(run_dir: Path) -> AuditStatus:
     """Verify the run's audit log now; a failure is a status to show, not an exception."""
     from ..audit import verify_log
@@ -210,8 +222,9 @@ def render_html(run: dict, header: Sequence[str], rows: Sequence[Sequence[str]],
     ]
     for r in stages:
         body += [f'<h3 id="stage-{html.escape(r["id"])}">{html.escape(r["id"])}</h3>']
-        if r.get("note"):
-            body.append(f"<p>{html.escape(r['note'])}</p>")
+        for text in (r.get("note"), kickstart_note(r.get("learner") or {})):
+            if text:
+                body.append(f"<p>{html.escape(text)}</p>")
         body.append(_png(plots / f"curve_{r['id']}.png", f"{r['id']} learning curve"))
     body += ["</body>", "</html>", ""]
     return "\n".join(body)

@@ -440,7 +440,7 @@ def _log_chunk(ctx: RunContext, stage: Stage, prog: StageProgress, m: dict, seco
         "success_rate": success, "mean_return": per("sum_return"),
         "mean_reward": per("sum_return") / (max(agents, 1) * mean_len_s) if mean_len_s else 0.0,
         "hard_stop_episodes": int(m["sum_hard_stops"]), "crashes": int(m["sum_crashes"]),
-        **{k: float(m[k]) for k in ("loss", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")},
+        **{k: float(m[k]) for k in ("loss", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "teacher_loss", "teacher_weight")},
     }
     ctx.tb_step += 1
     scalars = {f"{stage.id}/{k}": record[k] for k in ("success_rate", "mean_return", "mean_reward", "loss", "value_loss", "entropy", "approx_kl", "agent_steps_per_s")}

@@ -66,6 +66,13 @@ class PPOConfig(pydantic.BaseModel):
     # Of those, the world groups flown by the family's scripted red team (the gate's opponent)
     # instead of a snapshot; the rest play snapshots of the learner (learn/selfplay.py).
     scripted_opponents: int = pydantic.Field(1, ge=0)
+    # Kickstarting (Schmitt et al., 2018): while teacher_coef > 0 the actor's loss also pulls its
+    # deterministic action towards the family's scripted pilot's on the states the learner visits,
+    # the weight falling linearly to zero over teacher_updates updates of the stage. The learner
+    # flies (the data stay on-policy, and the pilot labels what the learner sees, so it is taught
+    # where it actually goes); the gate judges the learner alone. Off by default.
+    teacher_coef: float = pydantic.Field(0.0, ge=0)
+    teacher_updates: int = pydantic.Field(200, ge=1)
 
     @pydantic.model_validator(mode="after")
     def _shapes_divide(self) -> "PPOConfig":
@@ -112,6 +119,7 @@ class Transition:
     truncated: jax.Array  # (W,)
     info: dict  # finished episodes' results (W,)
     episode_digest: jax.Array  # (W, 2) the trajectory digest of an episode that ended here, else 0
+    teacher: jax.Array | None  # (W, N, 4) the scripted pilot's actions for these views (kickstarting), else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,6 +190,7 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
     critic_size = nets.ID_FEATURES + (env.global_size if c.algorithm == "mappo" else env.obs_size)
     optimizer = optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(c.learning_rate, eps=1e-5))
     world_steps = c.num_worlds * c.rollout_len
+    kickstart = c.teacher_coef > 0
 
     # -- networks over (W, N, ...) batches ---------------------------------------------------
 
@@ -266,10 +275,11 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             # and the rewards they earned; an episode's digest is complete on its last step.
             digest = trajectory.mix(digest, (envs.sim, action, nxt.reward))
             finished = nxt.info["episode_finished"]
+            teacher = jnp.clip(jax.vmap(env.task.scripted_policy)(envs), -1.0, 1.0) if kickstart else None
             t = Transition(
                 view=view, global_state=glob, mask=envs.obs.action_mask, u=u, log_prob=log_prob, value=value, final_value=final,
                 reward=nxt.reward * c.reward_scale, terminated=nxt.done, truncated=nxt.truncated, info=info,
-                episode_digest=jnp.where(finished[:, None], digest, jnp.uint32(0)),
+                episode_digest=jnp.where(finished[:, None], digest, jnp.uint32(0)), teacher=teacher,
             )
             digest = jnp.where(finished[:, None], trajectory.init_digest(c.num_worlds), digest)
             return (nxt, digest), t
@@ -278,7 +288,11 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
 
     # -- loss --------------------------------------------------------------------------------
 
-    def loss_fn(params: tuple[dict, dict], batch: dict) -> tuple[jax.Array, dict]:
+    def teacher_weight(updates: jax.Array) -> jax.Array:
+        """The kickstarting weight at this update of the stage: teacher_coef falling linearly to 0."""
+        return c.teacher_coef * jnp.maximum(0.0, 1.0 - updates.astype(jnp.float32) / c.teacher_updates)
+
+    def loss_fn(params: tuple[dict, dict], batch: dict, teach: jax.Array) -> tuple[jax.Array, dict]:
         actor, critic = params
         w = batch["mask"].astype(jnp.float32)
         mean = nets.actor_mean(actor, actor_inputs(batch["view"], 0))
@@ -294,6 +308,10 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
         value_loss = 0.5 * _masked_mean((value - batch["target"]) ** 2, w)
         entropy = dist.entropy(actor["log_std"])
         total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
+        # The squared distance of the deterministic action from the pilot's, in the normalised
+        # action box; it trains the mean only, so the exploration noise stays PPO's to set.
+        teacher_loss = _masked_mean(jnp.sum((dist.mode(mean) - batch["teacher"]) ** 2, axis=-1), w) if kickstart else jnp.float32(0.0)
+        total = total + teach * teacher_loss
         return total, {
             "loss": total,
             "policy_loss": policy_loss,
@@ -301,6 +319,8 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             "entropy": entropy,
             "approx_kl": _masked_mean(ratio - 1.0 - log_ratio, w),
             "clip_fraction": _masked_mean((jnp.abs(ratio - 1.0) > c.clip_eps).astype(jnp.float32), w),
+            "teacher_loss": teacher_loss,
+            "teacher_weight": teach,
         }
 
     # -- one update --------------------------------------------------------------------------
@@ -321,6 +341,9 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             "view": flat(traj.view), "global_state": flat(traj.global_state), "mask": flat(traj.mask), "u": flat(traj.u),
             "log_prob": flat(traj.log_prob), "advantage": flat(advantage), "target": flat(target),
         }
+        if kickstart:
+            batch["teacher"] = flat(traj.teacher)
+        teach = teacher_weight(state.updates)
 
         def epoch(carry, k):
             perm = jax.random.permutation(k, world_steps)
@@ -328,7 +351,7 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
 
             def minibatch(carry, mb):
                 params, opt_state = carry
-                grads, stats = jax.grad(loss_fn, has_aux=True)(params, mb)
+                grads, stats = jax.grad(loss_fn, has_aux=True)(params, mb, teach)
                 updates, opt_state = optimizer.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), stats
 
