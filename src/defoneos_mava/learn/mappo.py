@@ -35,6 +35,9 @@ from . import networks as nets
 from .gae import gae
 
 
+TEACHER_BOUND = 0.995  # |action| of a teacher's target: atanh(0.995) = 3.0, a mean the actor can reach
+
+
 class PPOConfig(pydantic.BaseModel):
     """Learner hyperparameters (a curriculum stage's ``overrides.learner`` sets any of them)."""
 
@@ -67,7 +70,7 @@ class PPOConfig(pydantic.BaseModel):
     # instead of a snapshot; the rest play snapshots of the learner (learn/selfplay.py).
     scripted_opponents: int = pydantic.Field(1, ge=0)
     # Kickstarting (Schmitt et al., 2018): while teacher_coef > 0 the actor's loss also pulls its
-    # deterministic action towards the family's scripted pilot's on the states the learner visits,
+    # policy towards the family's scripted pilot's action on the states the learner visits,
     # the weight falling linearly to zero over teacher_updates updates of the stage. The learner
     # flies (the data stay on-policy, and the pilot labels what the learner sees, so it is taught
     # where it actually goes); the gate judges the learner alone. Off by default.
@@ -119,7 +122,7 @@ class Transition:
     truncated: jax.Array  # (W,)
     info: dict  # finished episodes' results (W,)
     episode_digest: jax.Array  # (W, 2) the trajectory digest of an episode that ended here, else 0
-    teacher: jax.Array | None  # (W, N, 4) the scripted pilot's actions for these views (kickstarting), else None
+    teacher: jax.Array | None  # (W, N, 4) the scripted pilot's pre-squash actions for these views (kickstarting), else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,7 +278,8 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
             # and the rewards they earned; an episode's digest is complete on its last step.
             digest = trajectory.mix(digest, (envs.sim, action, nxt.reward))
             finished = nxt.info["episode_finished"]
-            teacher = jnp.clip(jax.vmap(env.task.scripted_policy)(envs), -1.0, 1.0) if kickstart else None
+            # The pilot's action before the squash (a saturated one held just inside the box).
+            teacher = jnp.arctanh(jnp.clip(jax.vmap(env.task.scripted_policy)(envs), -TEACHER_BOUND, TEACHER_BOUND)) if kickstart else None
             t = Transition(
                 view=view, global_state=glob, mask=envs.obs.action_mask, u=u, log_prob=log_prob, value=value, final_value=final,
                 reward=nxt.reward * c.reward_scale, terminated=nxt.done, truncated=nxt.truncated, info=info,
@@ -308,9 +312,13 @@ def make_learner(config: PPOConfig, env: SwarmEnv, env_params: EnvParams, device
         value_loss = 0.5 * _masked_mean((value - batch["target"]) ** 2, w)
         entropy = dist.entropy(actor["log_std"])
         total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
-        # The squared distance of the deterministic action from the pilot's, in the normalised
-        # action box; it trains the mean only, so the exploration noise stays PPO's to set.
-        teacher_loss = _masked_mean(jnp.sum((dist.mode(mean) - batch["teacher"]) ** 2, axis=-1), w) if kickstart else jnp.float32(0.0)
+        # Kickstarting's cross-entropy for a deterministic teacher: the negative log-density of
+        # the pilot's action under the policy, before the squash (the squash's Jacobian does not
+        # depend on the parameters). It moves the mean and also the noise, towards the size of
+        # the learner's remaining error: measured on S6, a policy that kept the initial noise
+        # while it imitated flew well only with that noise, and its deterministic action, which
+        # the gate flies, drifted off the states it had trained on and lost every game.
+        teacher_loss = -_masked_mean(dist.gaussian_log_prob(batch["teacher"], mean, actor["log_std"]), w) if kickstart else jnp.float32(0.0)
         total = total + teach * teacher_loss
         return total, {
             "loss": total,
