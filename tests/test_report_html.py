@@ -122,6 +122,18 @@ def test_peak_device_memory_is_reported_where_the_backend_keeps_it(run_dir, tmp_
     assert "Peak device memory by the end of this stage: 3.50 GiB" in (copy / "report.md").read_text()
 
 
+def test_a_kickstarted_stage_says_so_in_both_reports(run_dir, tmp_path):
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    assert "Kickstarted" not in (copy / "report.md").read_text()
+    document = json.loads((copy / "results.json").read_text())
+    document["results"][0]["learner"].update(teacher_coef=1.0, teacher_updates=400)
+    (copy / "results.json").write_text(json.dumps(document))
+    report.main([str(copy)])
+    for name in ("report.md", "report.html"):
+        assert "Kickstarted" in (copy / name).read_text() and "over 400 updates" in (copy / name).read_text()
+
+
 NOW = 1_800_000_000
 
 

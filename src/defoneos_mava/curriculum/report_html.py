@@ -70,7 +70,7 @@ def kickstart_note(learner: dict) -> str:
     if coef <= 0:
         return ""
     return (
-        f"Kickstarted: the actor's loss also pulled its deterministic action towards the family's scripted pilot's, "
+        f"Kickstarted: the actor's loss also pulled the policy towards the family's scripted pilot's actions "
         f"with a weight of {coef:g} falling linearly to 0 over {int(learner['teacher_updates'])} updates. "
         "The gate flew the learned actor alone."
     )
