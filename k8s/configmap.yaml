@@ -50,7 +50,8 @@ data:
         # the end also needs a longer horizon than 0.99 (5 s) gives.
         # From S4 on, each stage is kickstarted by its family's scripted pilot (learner teacher_coef,
         # docs/training.md): on the CPU, S5 from fresh networks went from 1 success of 500 at its
-        # gate without it to 423 of 500 with it (README, "Kickstarting").
+        # gate without it to 444 of 500 with it, and with it every stage of this file passes
+        # (README, "Kickstarting by the scripted pilots" and "The whole curriculum on this CPU").
         overrides:
           learner: {learning_rate: 3.0e-4, ent_coef: 0.005, gamma: 0.995, teacher_coef: 1.0, teacher_updates: 400}
         # Measured on an H100 (benchmarks/curriculum-h100-c9be45a, README): after its peak the policy
