@@ -75,6 +75,7 @@ def kickstart_note(learner: dict) -> str:
         "The gate flew the learned actor alone."
     )
 
+
 def audit_status(run_dir: Path) -> AuditStatus:
     """Verify the run's audit log now; a failure is a status to show, not an exception."""
     from ..audit import verify_log

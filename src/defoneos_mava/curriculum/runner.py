@@ -443,7 +443,7 @@ def _log_chunk(ctx: RunContext, stage: Stage, prog: StageProgress, m: dict, seco
         **{k: float(m[k]) for k in ("loss", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "teacher_loss", "teacher_weight")},
     }
     ctx.tb_step += 1
-    scalars = {f"{stage.id}/{k}": record[k] for k in ("success_rate", "mean_return", "mean_reward", "loss", "value_loss", "entropy", "approx_kl", "agent_steps_per_s")}
+    scalars = {f"{stage.id}/{k}": record[k] for k in ("success_rate", "mean_return", "mean_reward", "loss", "value_loss", "entropy", "approx_kl", "teacher_loss", "agent_steps_per_s")}
     ctx.log.write(record, ctx.tb_step, scalars)
     return success
 
