@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from defoneos_mava.bench.__main__ import main
 from defoneos_mava.bench.table import BEGIN, END, update_readme
 
@@ -24,11 +26,12 @@ def test_physics_benchmark_writes_rows_that_measured_flight(tmp_path):
     assert BEGIN in text and END in text and "| jax |" in text
 
 
-def test_unknown_backend_is_one_clear_error(tmp_path):
+@pytest.mark.parametrize("command, flag", [("physics", "--backends"), ("env", "--physics"), ("train", "--physics")])
+def test_unknown_backend_is_one_clear_error(tmp_path, command, flag):
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, "-m", "defoneos_mava.bench", "physics", "--backends", "warp", "--output", str(tmp_path)], capture_output=True, text=True, env=env, timeout=120)
+    out = subprocess.run([sys.executable, "-m", "defoneos_mava.bench", command, flag, "warp", "--output", str(tmp_path)], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 2
-    assert "Traceback" not in out.stderr and "--backends" in out.stderr and "warp" in out.stderr
+    assert "Traceback" not in out.stderr and flag in out.stderr and "warp" in out.stderr
     assert not any(tmp_path.iterdir())
 
 

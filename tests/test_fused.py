@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from defoneos_mava.sim import simulator as sim
 
@@ -36,3 +37,31 @@ def test_fused_is_deterministic():
     a, b = run("fused"), run("fused")
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.slow  # a minute here, nearly all of it compiling the interpreted kernel inside the env
+def test_an_env_flies_the_fused_physics_as_it_flies_the_xla_path():
+    # SwarmEnv(physics="fused") steps the whole batch's physics in the kernel, inside the env's
+    # own step: its drones and observations track the XLA env's within float tolerance, in
+    # step_batch and in the one-world step.
+    import dataclasses
+
+    from defoneos_mava.envs.core import AutoReset
+    from defoneos_mava.envs.registry import make
+
+    env, params = make("formation-v0")
+    fused = dataclasses.replace(env, physics="fused")
+    worlds = 2
+    states = jax.vmap(lambda k: AutoReset(env).reset(k, params))(jax.random.split(jax.random.PRNGKey(4), worlds))
+    step_xla, step_fused = jax.jit(AutoReset(env).step_batch), jax.jit(AutoReset(fused).step_batch)
+    a, b = states, states
+    for t in range(4):
+        acts = jax.random.uniform(jax.random.PRNGKey(t), (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
+        a, b = step_xla(a, acts), step_fused(b, acts)
+    np.testing.assert_allclose(b.sim.pos, a.sim.pos, atol=1e-4)
+    np.testing.assert_allclose(b.sim.vel, a.sim.vel, atol=1e-4)
+    np.testing.assert_allclose(b.obs.agents_view, a.obs.agents_view, atol=1e-3)
+    assert float(jnp.abs(a.sim.vel).max()) > 0.5  # they really flew
+    one = jax.jit(AutoReset(fused).step)(jax.tree_util.tree_map(lambda x: x[0], states), acts[0] * 0)
+    alone = jax.jit(AutoReset(env).step)(jax.tree_util.tree_map(lambda x: x[0], states), acts[0] * 0)
+    np.testing.assert_allclose(one.sim.pos, alone.sim.pos, atol=1e-4)

@@ -44,6 +44,7 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--ids", default=None, help="comma list of registered ids (default: all)")
     ev.add_argument("--worlds", type=_ints, default=[1024], help="comma list of world counts")
     ev.add_argument("--total", type=_ints, default=None, help="comma list of drones in flight, red included (worlds = total / drones per world); overrides --worlds")
+    ev.add_argument("--physics", default="jax", help="comma list of the env's physics backends: jax, fused")
     ev.add_argument("--ticks", type=int, default=50)
     ev.add_argument("--repeats", type=int, default=3)
     ev.add_argument("--output", type=Path, default=Path("benchmarks"))
@@ -53,6 +54,7 @@ def parser() -> argparse.ArgumentParser:
     tr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
     tr.add_argument("--rollout-len", type=_ints, default=[64], help="comma list of rollout lengths")
     tr.add_argument("--minibatches", type=_ints, default=[4], help="comma list of minibatch counts")
+    tr.add_argument("--physics", default="jax", help="comma list of the env's physics backends: jax, fused")
     tr.add_argument("--epochs", type=int, default=4)
     tr.add_argument("--repeats", type=int, default=3)
     tr.add_argument("--output", type=Path, default=Path("benchmarks"))
@@ -72,6 +74,8 @@ def parser() -> argparse.ArgumentParser:
     pr.add_argument("--ids", default="hover-v0,bvr-v0", help="comma list of registered ids")
     pr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
     pr.add_argument("--repeats", type=int, default=10)
+    pr.add_argument("--fused", action="store_true", help="also time the step and the tick on the fused physics")
+    pr.add_argument("--no-vmapped", action="store_true", help="leave out vmap(step) and the shield's sweeps (shares are then of step_batch)")
     pr.add_argument("--output", type=Path, default=Path("benchmarks"))
     pr.add_argument("--machine", default=None)
     tb = sub.add_parser("table", help="rewrite the generated tables in benchmarks/README.md from the JSON files")
@@ -213,11 +217,11 @@ def run_env(args: argparse.Namespace) -> dict:
 
     rows = []
     unit = "agent-steps/s (one agent, one 50 ms step: physics, sensing, comms, task, reward, observation, auto-reset)"
-    for env_id in _registered_ids(args.ids):
+    for env_id, physics in itertools.product(_registered_ids(args.ids), _physics(args.physics)):
         for worlds in env_bench.world_counts(env_id, args.worlds, args.total):
-            row = env_bench.measure(env_id, worlds, args.ticks, args.repeats)
+            row = env_bench.measure(env_id, worlds, args.ticks, args.repeats, physics)
             rows.append(row)
-            print(f"{env_id:14s} agents={row['agents']:2d} worlds={row['worlds']:7d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
+            print(f"{env_id:14s} {physics:5s} agents={row['agents']:2d} worlds={row['worlds']:7d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
             _write_rows(args, "env", unit, rows)  # after every row, so a run cut off at its limit keeps what it measured
     return _write_rows(args, "env", unit, rows)
 
@@ -227,12 +231,12 @@ def run_train(args: argparse.Namespace) -> dict:
 
     unit = "agent-steps/s of MAPPO training (rollout with the policy, GAE, the epochs of minibatch updates)"
     rows = []
-    for env_id in _registered_ids(args.ids):
+    for env_id, physics in itertools.product(_registered_ids(args.ids), _physics(args.physics)):
         for worlds, rollout_len, minibatches in itertools.product(args.worlds, args.rollout_len, args.minibatches):
-            row = train_bench.measure(env_id, worlds, rollout_len, minibatches, args.repeats, args.epochs)
+            row = train_bench.measure(env_id, worlds, rollout_len, minibatches, args.repeats, args.epochs, physics)
             rows.append(row)
             print(
-                f"{env_id:14s} agents={row['agents']:2d} worlds={worlds:6d} T={rollout_len:3d} epochs={args.epochs} minibatches={minibatches:3d}  "
+                f"{env_id:14s} {physics:5s} agents={row['agents']:2d} worlds={worlds:6d} T={rollout_len:3d} epochs={args.epochs} minibatches={minibatches:3d}  "
                 f"{row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)",
                 flush=True,
             )
@@ -247,12 +251,21 @@ def run_profile(args: argparse.Namespace) -> dict:
     rows = []
     for env_id in _registered_ids(args.ids):
         for worlds in args.worlds:
-            row = profile.measure(env_id, worlds, args.repeats)
+            row = profile.measure(env_id, worlds, args.repeats, include_fused=args.fused, include_vmapped=not args.no_vmapped)
             rows.append(row)
             parts = "  ".join(f"{k} {v['median_ms']:.3f} ms/{v['kernels']}k" for k, v in row["parts"].items())
             print(f"{env_id:14s} worlds={worlds:7d}  {parts}", flush=True)
             _write_rows(args, "profile", unit, rows)
     return _write_rows(args, "profile", unit, rows)
+
+
+def _physics(text: str) -> list[str]:
+    """The env physics backends named on the command line, checked before anything runs."""
+    names = [n for n in text.split(",") if n]
+    unknown = [n for n in names if n not in ("jax", "fused")]
+    if unknown or not names:
+        raise UserError(f"unknown physics backend(s) {unknown or text!r}", field="--physics", fix="use a comma list of jax, fused")
+    return names
 
 
 def _registered_ids(text: str | None) -> list[str]:

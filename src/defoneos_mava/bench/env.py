@@ -22,10 +22,10 @@ def world_counts(env_id: str, worlds: list[int], total: list[int] | None) -> lis
     return [max(1, t // env.n_drones) for t in total]
 
 
-def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any]:
+def measure(env_id: str, worlds: int, ticks: int, repeats: int, physics: str = "jax") -> dict[str, Any]:
     from .common import time_call
 
-    env, params = make(env_id)
+    env, params = make(env_id, physics=physics)
     wrapped = AutoReset(env)
     state0 = jax.jit(jax.vmap(lambda k: wrapped.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
     step = wrapped.step_batch  # as training steps its worlds
@@ -47,6 +47,7 @@ def measure(env_id: str, worlds: int, ticks: int, repeats: int) -> dict[str, Any
     final, finished = compiled(state0, jax.random.PRNGKey(3))
     return {
         "env_id": env_id,
+        "physics": physics,
         "agents": env.n_agents,
         "worlds": worlds,
         "ticks": ticks,

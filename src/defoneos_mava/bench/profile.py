@@ -9,6 +9,7 @@ launches (many small kernels at a few microseconds each) rather than by FLOPs or
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import time
 from typing import Any
@@ -61,7 +62,9 @@ def _timed(fn, args: tuple, repeats: int) -> dict[str, Any]:
     }
 
 
-def measure(env_id: str, worlds: int, repeats: int) -> dict[str, Any]:
+def measure(env_id: str, worlds: int, repeats: int, include_fused: bool = False, include_vmapped: bool = True) -> dict[str, Any]:
+    """``include_fused`` adds the step and the tick on the fused physics; ``include_vmapped``
+    (on by default) times ``vmap(step)`` and the shield's sweeps, slow to compile and run."""
     env, params = make(env_id)
     state = jax.jit(jax.vmap(lambda k: env.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
@@ -79,15 +82,23 @@ def measure(env_id: str, worlds: int, repeats: int) -> dict[str, Any]:
         "after_physics": (lambda s, d: jax.vmap(lambda st, dr: env.advance(st, dr))(s, d), (state, drones)),
         "reset": (lambda s: jax.vmap(lambda st: env.reset(st.key, st.params))(s), (state,)),
     }
+    if include_fused:  # the same step and tick with the physics in the fused kernel (SwarmEnv.physics)
+        fused = dataclasses.replace(env, physics="fused")
+        parts["step_batch_fused"] = (fused.step_batch, (state, actions))
+        parts["physics_fused"] = (sim.make_batched_step(fused.sim_config, params_batched=True), (state.sim_params, state.sim, cmd, keys))
+    if not include_vmapped:
+        del parts["step"], parts["shield"]
     rows = {name: _timed(fn, args, repeats) for name, (fn, args) in parts.items()}
-    step_ms = rows["step"]["median_ms"]
+    whole = "step" if include_vmapped else "step_batch"
+    step_ms = rows[whole]["median_ms"]
     return {
         "env_id": env_id,
         "worlds": worlds,
         "agents": env.n_agents,
         "drones": env.n_drones,
         "parts": rows,
-        "share_of_step": {k: v["median_ms"] / step_ms for k, v in rows.items() if k != "step"},
+        "share_of": whole,
+        "share_of_step": {k: v["median_ms"] / step_ms for k, v in rows.items() if k != whole},
         "drone_ticks_per_s": worlds * env.n_drones / (step_ms * 1e-3),
         "process_peak_memory_bytes": peak_device_memory_bytes(),
     }

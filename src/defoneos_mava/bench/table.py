@@ -39,23 +39,34 @@ def physics_table(result: dict) -> str:
 
 def env_table(result: dict) -> str:
     lines = _heading(result, f"env: {result['machine']}", "random actions, auto-reset on.") + [
-        "| env id | agents | worlds | agent-steps/s | compile s |",
-        "| --- | --- | --- | --- | --- |",
+        "| env id | physics | agents | worlds | agent-steps/s | drone-ticks/s | peak device memory | compile s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in result["rows"]:
-        lines.append(f"| {r['env_id']} | {r['agents']} | {r['worlds']:,} | {r['agent_steps_per_s']:.3g} | {r['compile_s']:.1f} |")
+        lines.append(
+            f"| {r['env_id']} | {r.get('physics', 'jax')} | {r['agents']} | {r['worlds']:,} | {r['agent_steps_per_s']:.3g} | "
+            f"{format(r['drone_ticks_per_s'], '.3g') if 'drone_ticks_per_s' in r else '-'} | {_memory(r)} | {r['compile_s']:.1f} |"
+        )
     return "\n".join(lines)
+
+
+def _memory(row: dict) -> str:
+    """The process's peak device memory when the row was measured (a running peak: rows measured
+    later in one process never show less), or a dash where the device does not report it."""
+    peak = row.get("process_peak_memory_bytes")
+    return f"{peak / 1e9:.2f} GB" if peak else "-"
 
 
 def train_table(result: dict) -> str:
     first = result["rows"][0]
     lines = _heading(result, f"train: {result['machine']}", f"MAPPO, rollout {first['rollout_len']}, {first['epochs']} epochs x {first['minibatches']} minibatches per update.") + [
-        "| env id | agents | adversaries | worlds | agent-steps/s | drone-ticks/s | compile s |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| env id | physics | agents | adversaries | worlds | agent-steps/s | drone-ticks/s | peak device memory | compile s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['env_id']} | {r['agents']} | {r['adversaries']} | {r['worlds']:,} | {r['agent_steps_per_s']:.3g} | {r['drone_ticks_per_s']:.3g} | {r['compile_s']:.1f} |"
+            f"| {r['env_id']} | {r.get('physics', 'jax')} | {r['agents']} | {r['adversaries']} | {r['worlds']:,} | {r['agent_steps_per_s']:.3g} | "
+            f"{r['drone_ticks_per_s']:.3g} | {_memory(r)} | {r['compile_s']:.1f} |"
         )
     return "\n".join(lines)
 

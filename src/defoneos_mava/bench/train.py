@@ -14,10 +14,10 @@ from ..envs.registry import make
 from ..learn.mappo import PPOConfig, make_learner
 
 
-def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeats: int, epochs: int = 4) -> dict[str, Any]:
+def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeats: int, epochs: int = 4, physics: str = "jax") -> dict[str, Any]:
     from .common import time_call
 
-    env, params = make(env_id)
+    env, params = make(env_id, physics=physics)
     config = PPOConfig(num_worlds=worlds, rollout_len=rollout_len, updates_per_chunk=1, epochs=epochs, minibatches=minibatches)
     learner = make_learner(config, env, params)
     state = learner.init(jax.random.PRNGKey(0))
@@ -36,6 +36,7 @@ def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeat
     steps = learner.agent_steps_per_chunk()
     return {
         "env_id": env_id,
+        "physics": physics,
         "agents": env.n_agents,
         "adversaries": env.n_adversaries,
         "worlds": worlds,

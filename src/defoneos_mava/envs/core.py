@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar, Literal, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -177,6 +177,10 @@ class SwarmEnv:
     n_adversaries: int = 0
     adversary_airframe: str | None = None  # default: the blue airframe
     rewards: RewardProgram | None = None  # default: the project registry's program for the family
+    # The physics backend of the tick: "jax" (XLA, per world) or "fused" (one Pallas kernel per
+    # block of drones over the whole batch; tolerance-equal to "jax", not bit-equal, so a run and
+    # its replay must use the same one). ``step`` on one world runs "fused" as a batch of one.
+    physics: Literal["jax", "fused"] = "jax"
 
     @functools.cached_property
     def reward_program(self) -> RewardProgram:
@@ -192,7 +196,7 @@ class SwarmEnv:
 
     @property
     def sim_config(self) -> sim.SimConfig:
-        return sim.SimConfig(n_drones=self.n_drones, substeps=self.substeps)
+        return sim.SimConfig(n_drones=self.n_drones, substeps=self.substeps, backend=self.physics)
 
     @property
     def has_opponent_view(self) -> bool:
@@ -331,7 +335,10 @@ class SwarmEnv:
         blue = command[:, : self.n_agents]
         needed = jax.vmap(lambda s, c: self._shield_call(safety.needs_projection, s, c))(states, blue)
         shielded = jax.lax.cond(jnp.any(needed), lambda c: jax.vmap(self.shield)(states, c), safety.unfiltered, blue)
-        return jax.vmap(self._fly)(states, command, shielded)
+        keys = jax.vmap(lambda k: jax.random.split(k, 6))(states.key)
+        command = command.at[:, : self.n_agents].set(shielded.setpoint)
+        drones = self._physics_batch(states.sim_params, states.sim, command, keys[:, 1])
+        return jax.vmap(lambda s, d, k, sh: self.advance(s, d, self._after_keys(k), sh))(states, drones, keys, shielded)
 
     def commands(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> jax.Array:
         """(N + M, 4) this tick's velocity setpoints in m/s, red's included (its scripted policy's
@@ -345,10 +352,26 @@ class SwarmEnv:
 
     def _fly(self, state: EnvState, command: jax.Array, shielded: safety.ShieldResult) -> EnvState:
         """The physics tick on the shielded setpoints, then everything after it (``advance``)."""
-        key, k_sim, k_sense, k_comms, k_task, k_jam = jax.random.split(state.key, 6)
+        keys = jax.random.split(state.key, 6)
         command = command.at[: self.n_agents].set(shielded.setpoint)
-        drones = sim.make_step(self.sim_config)(state.sim_params, state.sim, command, k_sim)
-        return self.advance(state, drones, (key, k_sense, k_comms, k_task, k_jam), shielded)
+        if self.physics == "jax":
+            drones = sim.make_step(self.sim_config)(state.sim_params, state.sim, command, keys[1])
+        else:  # the fused kernel steps batches: this world as a batch of one
+            one = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
+            batch = self._physics_batch(one(state.sim_params), one(state.sim), one(command), one(keys[1]))
+            drones = jax.tree_util.tree_map(lambda x: x[0], batch)
+        return self.advance(state, drones, self._after_keys(keys), shielded)
+
+    def _physics_batch(self, sim_params: sim.SimParams, drones: DroneState, command: jax.Array, keys: jax.Array) -> DroneState:
+        """The physics tick of a batch of worlds (leading axis), each with its own parameters:
+        ``vmap`` of the one-world tick for "jax", whole-batch kernels for "fused"."""
+        return sim.make_batched_step(self.sim_config, params_batched=True)(sim_params, drones, command, keys)
+
+    @staticmethod
+    def _after_keys(keys: jax.Array) -> tuple[jax.Array, ...]:
+        """``advance``'s keys from the tick's six: (next, sense, comms, task, jamming); the second
+        is the physics'."""
+        return keys[0], keys[2], keys[3], keys[4], keys[5]
 
     def advance(self, state: EnvState, drones: DroneState, keys: tuple[jax.Array, ...] | None = None, shielded: safety.ShieldResult | None = None) -> EnvState:
         """Everything a step does after the physics tick, given the drones that tick produced:

@@ -6,6 +6,8 @@ A registered id is a built-in scenario: later, scenario files (issue #5) build t
 
 from __future__ import annotations
 
+import dataclasses
+
 from collections.abc import Callable
 
 from ..errors import UserError
@@ -96,9 +98,13 @@ REGISTRY: dict[str, Callable[[], tuple[SwarmEnv, EnvParams]]] = {
 }
 
 
-def make(env_id: str) -> tuple[SwarmEnv, EnvParams]:
-    """The env and its stage parameters for a registered id."""
+def make(env_id: str, physics: str = "jax") -> tuple[SwarmEnv, EnvParams]:
+    """The env and its stage parameters for a registered id, its physics on the ``physics``
+    backend ("jax" or "fused", ``SwarmEnv.physics``)."""
+    if physics not in ("jax", "fused"):
+        raise UserError(f"unknown physics backend {physics!r}", field="physics", fix="use 'jax' or 'fused'")
     try:
-        return REGISTRY[env_id]()
+        env, params = REGISTRY[env_id]()
     except KeyError:
         raise UserError(f"unknown env id {env_id!r}", field="env", fix=f"use one of {sorted(REGISTRY)}") from None
+    return (env if physics == "jax" else dataclasses.replace(env, physics=physics)), params
