@@ -4,7 +4,7 @@
 # env-step profile (PROFILE_IDS at PROFILE_WORLDS, PROFILE_FLAGS="--fused --no-vmapped"), the training-throughput benchmark (TRAIN_IDS, TRAIN_WORLDS, TRAIN_PHYSICS,
 # TRAIN_ROLLOUTS, TRAIN_MINIBATCHES, TRAIN_EPOCHS), the simulator baselines (BASELINE_SIMS, with .wheels-baselines
 # carried too: scripts/baseline_wheels.sh), and a curriculum run (CURRICULUM=1; STAGES, LEARNER="k=v ...",
-# STAGE_LIMIT seconds, or per stage STAGE_LIMITS="s1_hover=80,s2_waypoint=40", CHAIN=1 for a run per stage) with --preset full.
+# STAGE_LIMIT seconds, or per stage STAGE_LIMITS="s1_hover=80,s2_waypoint=40", CHAIN=1 for a run per stage; CURRICULUM_FILE, default counter-drone-v1) with --preset full.
 # Everything lands in $OUT. The run folder (.gpu-run/RUN_NAME, default .gpu-run/run, an ignored path, so it and the
 # XLA cache in .xla-cache survive between calls while the machine stays warm) comes back as run.tar.gz (without
 # checkpoints, TensorBoard files and audit logs, which would pass the 16 MiB a returned file may hold); RESUME=1 continues it; FROM_RUN=<folder> lets a new run's stages start from another's.
@@ -37,7 +37,7 @@ fi
 # from the one before (FROM_RUN for the first) and going on after a stage that fails its gate, so
 # every stage gets its turn and its own report within one call.
 train_run() {  # run_dir from_run stages seconds (from_run and stages may be empty)
-  local args=(--curriculum curricula/counter-drone-v1.yaml --preset full --output "$1" --no-progress)
+  local args=(--curriculum "${CURRICULUM_FILE:-curricula/counter-drone-v1.yaml}" --preset full --output "$1" --no-progress)
   [ -n "${3:-}" ] && args+=(--stages "$3")
   [ -n "${2:-}" ] && args+=(--from-run "$2")
   local limit="${STAGE_LIMIT:-}" kv
@@ -60,6 +60,11 @@ if [ "${CURRICULUM:-0}" = 1 ]; then
     from="${FROM_RUN:-}"
     for stage in ${STAGES//,/ }; do
       left=$((deadline - SECONDS)); [ "$left" -le 30 ] && { echo "no time left for $stage"; break; }
+      # A folder a killed or refused process left (no results.json) would stop this stage's run:
+      # keep it aside, named, rather than delete what it holds.
+      if [ -d ".gpu-run/$stage" ] && [ ! -f ".gpu-run/$stage/results.json" ] && [ "${RESUME:-0}" != 1 ]; then
+        aside=".gpu-run/$stage.unfinished-$(date +%s)"; mv ".gpu-run/$stage" "$aside"; echo "moved the unfinished .gpu-run/$stage to $aside"
+      fi
       train_run ".gpu-run/$stage" "$from" "$stage" "$left"; runs+=("$stage"); from=".gpu-run/$stage"; pack_runs "${runs[@]}"
     done
   else

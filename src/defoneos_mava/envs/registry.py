@@ -7,7 +7,6 @@ A registered id is a built-in scenario: later, scenario files (issue #5) build t
 from __future__ import annotations
 
 import dataclasses
-
 from collections.abc import Callable
 
 from ..errors import UserError
