@@ -261,10 +261,12 @@ def run_profile(args: argparse.Namespace) -> dict:
 
 def _physics(text: str) -> list[str]:
     """The env physics backends named on the command line, checked before anything runs."""
+    from ..envs.core import PHYSICS_BACKENDS
+
     names = [n for n in text.split(",") if n]
-    unknown = [n for n in names if n not in ("jax", "fused")]
+    unknown = [n for n in names if n not in PHYSICS_BACKENDS]
     if unknown or not names:
-        raise UserError(f"unknown physics backend(s) {unknown or text!r}", field="--physics", fix="use a comma list of jax, fused")
+        raise UserError(f"unknown physics backend(s) {unknown or text!r}", field="--physics", fix=f"use a comma list of {', '.join(PHYSICS_BACKENDS)}")
     return names
 
 

@@ -166,6 +166,10 @@ class Task(Protocol):
         """(N, 4) normalised actions of a hand-written baseline."""
 
 
+PhysicsBackend = Literal["jax", "fused"]
+PHYSICS_BACKENDS: tuple[str, ...] = ("jax", "fused")  # the env's tick: simulator backends that step a batch of worlds
+
+
 @dataclasses.dataclass(frozen=True)
 class SwarmEnv:
     """A task family bound to a team and an airframe."""
@@ -180,7 +184,7 @@ class SwarmEnv:
     # The physics backend of the tick: "jax" (XLA, per world) or "fused" (one Pallas kernel per
     # block of drones over the whole batch; tolerance-equal to "jax", not bit-equal, so a run and
     # its replay must use the same one). ``step`` on one world runs "fused" as a batch of one.
-    physics: Literal["jax", "fused"] = "jax"
+    physics: PhysicsBackend = "jax"
 
     @functools.cached_property
     def reward_program(self) -> RewardProgram:

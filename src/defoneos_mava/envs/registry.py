@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 from ..errors import UserError
 from ..sim.environment import perfect_sensors
-from .core import EnvParams, SwarmEnv
+from .core import PHYSICS_BACKENDS, EnvParams, SwarmEnv
 from .contest import Contest
 from .escort import Escort
 from .formation import Formation
@@ -100,8 +100,8 @@ REGISTRY: dict[str, Callable[[], tuple[SwarmEnv, EnvParams]]] = {
 def make(env_id: str, physics: str = "jax") -> tuple[SwarmEnv, EnvParams]:
     """The env and its stage parameters for a registered id, its physics on the ``physics``
     backend ("jax" or "fused", ``SwarmEnv.physics``)."""
-    if physics not in ("jax", "fused"):
-        raise UserError(f"unknown physics backend {physics!r}", field="physics", fix="use 'jax' or 'fused'")
+    if physics not in PHYSICS_BACKENDS:
+        raise UserError(f"unknown physics backend {physics!r}", field="physics", fix=f"use one of {list(PHYSICS_BACKENDS)}")
     try:
         env, params = REGISTRY[env_id]()
     except KeyError:
