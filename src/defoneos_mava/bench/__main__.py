@@ -37,6 +37,9 @@ def parser() -> argparse.ArgumentParser:
     ph.add_argument("--ticks", type=int, default=20, help="ticks per timed call")
     ph.add_argument("--substeps", type=int, default=10)
     ph.add_argument("--unroll", choices=["off", "on", "both"], default="off")
+    ph.add_argument(
+        "--stage-barriers", choices=["off", "on", "both"], default="on", help="materialise the controller's stages (SimConfig.stage_barriers; jax and mjx)"
+    )
     ph.add_argument("--repeats", type=int, default=5)
     ph.add_argument("--output", type=Path, default=Path("benchmarks"))
     ph.add_argument("--machine", default=None, help="name in the output file (default: detected)")
@@ -75,6 +78,7 @@ def parser() -> argparse.ArgumentParser:
     pr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
     pr.add_argument("--repeats", type=int, default=10)
     pr.add_argument("--fused", action="store_true", help="also time the step and the tick on the fused physics")
+    pr.add_argument("--trace", action="store_true", help="trace step_batch's kernels: time per kernel and per part of the step")
     pr.add_argument("--no-vmapped", action="store_true", help="leave out vmap(step) and the shield's sweeps (shares are then of step_batch)")
     pr.add_argument("--output", type=Path, default=Path("benchmarks"))
     pr.add_argument("--machine", default=None)
@@ -90,7 +94,8 @@ def run_physics(args: argparse.Namespace) -> dict:
     for b in backends:
         if b not in ("jax", "fused", "mjx"):
             raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax, fused and/or mjx")
-    unrolls = {"off": [False], "on": [True], "both": [False, True]}[args.unroll]
+    choice = {"off": [False], "on": [True], "both": [True, False]}
+    unrolls, barriers = choice[args.unroll], choice[args.stage_barriers]
     rows = []
     for total in args.total:
         for drones in args.drones:
@@ -98,17 +103,25 @@ def run_physics(args: argparse.Namespace) -> dict:
             for backend in backends:
                 if backend == "mjx" and drones * worlds > args.mjx_max_total:
                     continue
-                variants = [(u, 128) for u in unrolls] if backend == "jax" else [(False, b) for b in args.blocks] if backend == "fused" else [(False, 128)]
-                for unroll, block in variants:
+                if backend == "jax":
+                    variants = [(u, 128, sb) for u in unrolls for sb in barriers]
+                elif backend == "fused":
+                    variants = [(False, b, True) for b in args.blocks]
+                else:
+                    variants = [(False, 128, sb) for sb in barriers]
+                for unroll, block, stage_barriers in variants:
                     try:
-                        row = physics.measure(backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats, block)
+                        row = physics.measure(
+                            backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats, block, stage_barriers
+                        )
                     except Exception as err:  # a backend that fails to compile here is reported, not fatal
                         print(f"{backend} drones/world={drones} worlds={worlds}: FAILED {type(err).__name__}: {str(err)[:2000]}", flush=True)
                         continue
                     rows.append(row)
                     _write_physics(args, rows)  # after every row, so a run cut off at its limit keeps what it measured
                     print(
-                        f"{backend:5s} unroll={str(unroll):5s} block={block if backend == 'fused' else '-':>4} drones/world={drones:3d} worlds={worlds:8d} "
+                        f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend == 'fused' else str(stage_barriers):5s} "
+                        f"block={block if backend == 'fused' else '-':>4} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
                         flush=True,
@@ -130,7 +143,8 @@ def _write_physics(args: argparse.Namespace, rows: list[dict]) -> dict:
         if r["backend"] != "mjx":
             continue
         for j in rows:
-            if j["backend"] in ("jax", "fused") and not j["unroll"] and (j["drones_per_world"], j["worlds"]) == (r["drones_per_world"], r["worlds"]):
+            same_build = not j["unroll"] and j.get("stage_barriers") in (None, r.get("stage_barriers"))
+            if j["backend"] in ("jax", "fused") and same_build and (j["drones_per_world"], j["worlds"]) == (r["drones_per_world"], r["worlds"]):
                 ratios.append({"backend": j["backend"], "fused_block": j["fused_block"], "drones_per_world": r["drones_per_world"], "worlds": r["worlds"], "over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"]})
     result = {
         "benchmark": "physics",
@@ -251,10 +265,14 @@ def run_profile(args: argparse.Namespace) -> dict:
     rows = []
     for env_id in _registered_ids(args.ids):
         for worlds in args.worlds:
-            row = profile.measure(env_id, worlds, args.repeats, include_fused=args.fused, include_vmapped=not args.no_vmapped)
+            row = profile.measure(env_id, worlds, args.repeats, include_fused=args.fused, include_vmapped=not args.no_vmapped, trace=args.trace)
             rows.append(row)
             parts = "  ".join(f"{k} {v['median_ms']:.3f} ms/{v['kernels']}k" for k, v in row["parts"].items())
             print(f"{env_id:14s} worlds={worlds:7d}  {parts}", flush=True)
+            for part, timed in row["parts"].items():
+                if "trace" in timed:
+                    stages = "  ".join(f"{k} {v['us_per_call'] / 1e3:.3f} ms/{v['launches_per_call']:.0f}" for k, v in timed["trace"]["stages"].items())
+                    print(f"  {part} kernels by part: {stages}", flush=True)
             _write_rows(args, "profile", unit, rows)
     return _write_rows(args, "profile", unit, rows)
 

@@ -17,8 +17,10 @@ from ..distributed import peak_device_memory_bytes
 from ..sim import simulator as sim
 
 
-def build_run(backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, block: int = 128):
-    config = sim.SimConfig(n_drones=drones, substeps=substeps, backend=backend, unroll=unroll, fused_block=block)
+def build_run(
+    backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, block: int = 128, stage_barriers: bool = True
+):
+    config = sim.SimConfig(n_drones=drones, substeps=substeps, backend=backend, unroll=unroll, fused_block=block, stage_barriers=stage_barriers)
     params = sim.make_params(config, airframe, dt=0.05)
     side = int(jnp.ceil(jnp.sqrt(drones)))
     idx = jnp.arange(drones)
@@ -39,11 +41,20 @@ def build_run(backend: str, airframe: str, drones: int, worlds: int, ticks: int,
 
 
 def measure(
-    backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, repeats: int, block: int = 128
+    backend: str,
+    airframe: str,
+    drones: int,
+    worlds: int,
+    ticks: int,
+    substeps: int,
+    unroll: bool,
+    repeats: int,
+    block: int = 128,
+    stage_barriers: bool = True,
 ) -> dict[str, Any]:
     from .common import time_call
 
-    run, state0 = build_run(backend, airframe, drones, worlds, ticks, substeps, unroll, block)
+    run, state0 = build_run(backend, airframe, drones, worlds, ticks, substeps, unroll, block, stage_barriers)
     t0 = time.perf_counter()
     compiled = run.lower(state0, jax.random.PRNGKey(1)).compile()
     compile_s = time.perf_counter() - t0
@@ -61,6 +72,7 @@ def measure(
         "ticks": ticks,
         "substeps": substeps,
         "unroll": unroll,
+        "stage_barriers": stage_barriers if backend != "fused" else None,
         "fused_block": block if backend == "fused" else None,
         "compile_s": round(compile_s, 3),
         "median_s": median,

@@ -43,7 +43,8 @@ def kernel_count(hlo_text: str) -> int:
     return count
 
 
-def _timed(fn, args: tuple, repeats: int) -> dict[str, Any]:
+def _timed(fn, args: tuple, repeats: int, trace: bool = False) -> dict[str, Any]:
+    """Compile ``fn`` on ``args``, time it, and count its kernels; ``trace`` adds the kernel trace."""
     from .common import time_call
 
     t0 = time.perf_counter()
@@ -53,18 +54,33 @@ def _timed(fn, args: tuple, repeats: int) -> dict[str, Any]:
     cost = compiled.cost_analysis() or {}
     if isinstance(cost, list):  # older jax returned one dict per computation
         cost = cost[0] if cost else {}
-    return {
+    row = {
         "median_ms": median * 1e3,
         "compile_s": round(compile_s, 3),
         "kernels": kernel_count(compiled.as_text()),
         "flops": float(cost.get("flops", 0.0)),
         "bytes_accessed": float(cost.get("bytes accessed", 0.0)),
     }
+    if trace:
+        from .trace import trace_call
+
+        try:
+            row["trace"] = trace_call(compiled, args, calls=min(repeats, 5))
+        except Exception as err:  # a profiler that cannot run here (no CUPTI, say) leaves the timings standing
+            row["trace_error"] = f"{type(err).__name__}: {str(err)[:500]}"
+            print(f"kernel trace failed: {row['trace_error']}", flush=True)
+    return row
 
 
-def measure(env_id: str, worlds: int, repeats: int, include_fused: bool = False, include_vmapped: bool = True) -> dict[str, Any]:
+TRACED_PARTS = ("step_batch", "step_batch_fused")  # the parts ``trace`` follows kernel by kernel
+
+
+def measure(
+    env_id: str, worlds: int, repeats: int, include_fused: bool = False, include_vmapped: bool = True, trace: bool = False
+) -> dict[str, Any]:
     """``include_fused`` adds the step and the tick on the fused physics; ``include_vmapped``
-    (on by default) times ``vmap(step)`` and the shield's sweeps, slow to compile and run."""
+    (on by default) times ``vmap(step)`` and the shield's sweeps, slow to compile and run;
+    ``trace`` records, for the whole ``step_batch``, each kernel's time and its part of the step."""
     env, params = make(env_id)
     state = jax.jit(jax.vmap(lambda k: env.reset(k, params)))(jax.random.split(jax.random.PRNGKey(0), worlds))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
@@ -88,7 +104,7 @@ def measure(env_id: str, worlds: int, repeats: int, include_fused: bool = False,
         parts["physics_fused"] = (sim.make_batched_step(fused.sim_config, params_batched=True), (state.sim_params, state.sim, cmd, keys))
     if not include_vmapped:
         del parts["step"], parts["shield"]
-    rows = {name: _timed(fn, args, repeats) for name, (fn, args) in parts.items()}
+    rows = {name: _timed(fn, args, repeats, trace and name in TRACED_PARTS) for name, (fn, args) in parts.items()}
     whole = "step" if include_vmapped else "step_batch"
     step_ms = rows[whole]["median_ms"]
     return {

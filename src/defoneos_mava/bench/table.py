@@ -18,15 +18,23 @@ def _heading(result: dict, title: str, detail: str) -> list[str]:
     return [f"### {title}", "", f"{device}; jax {env['jax']}; commit `{result['commit']}`; {detail}", ""]
 
 
+def _barriers(row: dict) -> str:
+    """The row's ``stage_barriers``; rows measured before the option existed had none (the
+    cascade fused whole), and the fused backend has no use for them."""
+    if row["backend"] == "fused":
+        return ""
+    return {True: "yes", False: "no", None: "no"}[row.get("stage_barriers")]
+
+
 def physics_table(result: dict) -> str:
     first = result["rows"][0]
     lines = _heading(result, result["machine"], f"airframe `{first['airframe']}`; {first['substeps']} substeps per 50 ms tick.") + [
-        "| backend | block | unrolled | drones/world | worlds | drones in flight | drone-ticks/s | peak device memory | compile s |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| backend | block | unrolled | stage barriers | drones/world | worlds | drones in flight | drone-ticks/s | peak device memory | compile s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['backend']} | {r.get('fused_block') or ''} | {'yes' if r['unroll'] else 'no'} | {r['drones_per_world']} | "
+            f"| {r['backend']} | {r.get('fused_block') or ''} | {'yes' if r['unroll'] else 'no'} | {_barriers(r)} | {r['drones_per_world']} | "
             f"{r['worlds']:,} | {r['drones_in_flight']:,} | {r['drone_ticks_per_s']:.3g} | {_memory(r)} | {r['compile_s']:.1f} |"
         )
     ratios = result.get("over_mjx") or [{"backend": "jax", **q, "over_mjx": q["jax_over_mjx"]} for q in result.get("jax_over_mjx", [])]

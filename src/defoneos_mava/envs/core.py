@@ -45,6 +45,13 @@ SAFETY_METRICS = {
 }
 
 
+def stage(name: str):
+    """Label the operations of one part of a step (``env.<name>`` in XLA's op names), so a
+    kernel trace (``bench profile --trace``) can say which part each kernel belongs to. A name
+    changes no computation."""
+    return jax.named_scope(f"env.{name}")
+
+
 def velocity_action(vel: jax.Array) -> jax.Array:
     """(N, 4) normalised actions for velocity setpoints ``vel`` (N, 3) in m/s, zero yaw rate:
     the inverse of the scaling ``SwarmEnv.step`` applies (scripted baselines use it)."""
@@ -335,13 +342,16 @@ class SwarmEnv:
         constraint) runs for every drone on every tick, even where the shield is off or every
         setpoint already meets its constraints; here it runs only on ticks where some drone of
         some world needs it."""
-        command = jax.vmap(self.commands)(states, actions, adversary_actions)
+        with stage("commands"):
+            command = jax.vmap(self.commands)(states, actions, adversary_actions)
         blue = command[:, : self.n_agents]
-        needed = jax.vmap(lambda s, c: self._shield_call(safety.needs_projection, s, c))(states, blue)
-        shielded = jax.lax.cond(jnp.any(needed), lambda c: jax.vmap(self.shield)(states, c), safety.unfiltered, blue)
+        with stage("shield"):
+            needed = jax.vmap(lambda s, c: self._shield_call(safety.needs_projection, s, c))(states, blue)
+            shielded = jax.lax.cond(jnp.any(needed), lambda c: jax.vmap(self.shield)(states, c), safety.unfiltered, blue)
         keys = jax.vmap(lambda k: jax.random.split(k, 6))(states.key)
         command = command.at[:, : self.n_agents].set(shielded.setpoint)
-        drones = self._physics_batch(states.sim_params, states.sim, command, keys[:, 1])
+        with stage("physics"):
+            drones = self._physics_batch(states.sim_params, states.sim, command, keys[:, 1])
         return jax.vmap(lambda s, d, k, sh: self.advance(s, d, self._after_keys(k), sh))(states, drones, keys, shielded)
 
     def commands(self, state: EnvState, actions: jax.Array, adversary_actions: jax.Array | None = None) -> jax.Array:
@@ -396,18 +406,24 @@ class SwarmEnv:
             key, _, k_sense, k_comms, k_task, k_jam = jax.random.split(state.key, 6)
         else:
             key, k_sense, k_comms, k_task, k_jam = keys
-        meas = sense(state.sim_params.sensors, drones, k_sense)
+        with stage("sense"):
+            meas = sense(state.sim_params.sensors, drones, k_sense)
         t = state.step + 1
-        out = self.task.update(params, state.task, drones, meas, t, k_task)
-        meas, radio_ok = self._interfere(params, out.task, drones, meas, k_jam)
-        comms = self._exchange(state.comms, self._blue(meas), radio_ok, params, k_comms)
+        with stage("task"):
+            out = self.task.update(params, state.task, drones, meas, t, k_task)
+        with stage("interference"):
+            meas, radio_ok = self._interfere(params, out.task, drones, meas, k_jam)
+        with stage("comms"):
+            comms = self._exchange(state.comms, self._blue(meas), radio_ok, params, k_comms)
         truncated = (t >= params.episode_ticks) & ~out.terminated
         done = out.terminated
-        signals = self._all_signals(state, drones, meas, comms, out, t, done | truncated)
-        signals.update(self._safety_signals(params, drones, out, signals, shielded))
-        terms = self.reward_program.contributions(params.reward_weights, signals, params.team_mask, TICK_S)
-        terms = jnp.where(params.team_mask[:, None], terms, 0.0)
-        reward = jnp.sum(terms, axis=-1)
+        with stage("signals"):
+            signals = self._all_signals(state, drones, meas, comms, out, t, done | truncated)
+            signals.update(self._safety_signals(params, drones, out, signals, shielded))
+        with stage("reward"):
+            terms = self.reward_program.contributions(params.reward_weights, signals, params.team_mask, TICK_S)
+            terms = jnp.where(params.team_mask[:, None], terms, 0.0)
+            reward = jnp.sum(terms, axis=-1)
         blue_crashed, was_crashed = drones.crashed[: self.n_agents], state.sim.crashed[: self.n_agents]
         new_crashes = jnp.sum((blue_crashed & ~was_crashed & params.team_mask).astype(jnp.int32))
         hard_stop = jnp.zeros((), bool)
@@ -445,7 +461,8 @@ class SwarmEnv:
             step=t,
             key=key,
         )
-        return self._observe_all(new, meas)
+        with stage("observe"):
+            return self._observe_all(new, meas)
 
     # -- signals -----------------------------------------------------------------------------
 
@@ -679,7 +696,8 @@ class AutoReset:
         over = nxt.done | nxt.truncated
 
         def with_resets(n: EnvState) -> EnvState:
-            fresh = jax.vmap(self.env.reset)(n.key, n.params)
+            with stage("reset"):
+                fresh = jax.vmap(self.env.reset)(n.key, n.params)
             return jax.tree_util.tree_map(lambda a, b: jnp.where(over.reshape(over.shape + (1,) * (a.ndim - 1)), a, b), fresh, n)
 
         started = jax.lax.cond(jnp.any(over), with_resets, lambda n: n, nxt)

@@ -46,6 +46,12 @@ class SimConfig:
     backend: Backend = "jax"
     collisions: bool = True
     unroll: bool = False  # unroll the substep loop (measure before turning on)
+    # Materialise each controller stage's outputs (velocity, attitude, rate, allocation) before
+    # the next stage reads them. Without it XLA fuses the whole cascade into every consumer and
+    # recomputes it there: the rotor allocation alone was duplicated for each rotor and state
+    # field, ten times the unique work (docs/physics.md). The fused backend's single kernel has no
+    # such duplication and ignores this.
+    stage_barriers: bool = True
     fused_block: int = 128  # drones per kernel program in the fused backend
 
     def __post_init__(self) -> None:
@@ -174,25 +180,33 @@ def jax_integrator(config: SimConfig) -> Integrate:
     return lambda q, s, fr: dyn.integrate_euler(q.airframe, s, fr, q.h)
 
 
+def _stage_barrier(config: SimConfig):
+    """``lax.optimization_barrier`` between controller stages where ``config`` asks for it."""
+    if config.stage_barriers and config.backend != "fused":
+        return jax.lax.optimization_barrier
+    return lambda values: values
+
+
 def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[Vec, DroneState]:
     """Run the controller cascade: rotor-speed targets and the updated controller state."""
     af, cp, command, h = q.airframe, q.controller, q.command, q.h
+    materialise = _stage_barrier(config)
     airborne = s.pos.z < -1e-3
     f_max = q.f_max
     vel_int = s.ctrl.vel_int
     if config.action_mode == "velocity":
         vel_sp = Vec(command[0], command[1], command[2])
-        thr_sp, vel_int = ctl.velocity_control(cp, vel_sp, s.vel, s.accel, vel_int, q.thr_hover, airborne, h)
+        thr_sp, vel_int = materialise(ctl.velocity_control(cp, vel_sp, s.vel, s.accel, vel_int, q.thr_hover, airborne, h))
         # PX4 offboard velocity + yaw rate: the yaw setpoint is the current heading.
         cos_yaw, sin_yaw = m3.heading(s.quat)
         q_sp = ctl.thrust_to_attitude(thr_sp, cos_yaw, sin_yaw)
         collective = thr_sp.norm()
-        rate_sp = ctl.attitude_control(cp, s.quat, q_sp, command[3])
+        rate_sp = materialise(ctl.attitude_control(cp, s.quat, q_sp, command[3]))
     else:
         collective = command[0]
         rate_sp = m3.clip(Vec(command[1], command[2], command[3]), -cp.rate_max, cp.rate_max)
-    torque, rate_int = ctl.rate_control(cp, rate_sp, s.omega, s.ang_accel, s.ctrl.rate_int, airborne, h)
-    f_target = ctl.allocate(af.mixer, af.torque_scale, f_max, collective, torque)
+    torque, rate_int, collective = materialise((*ctl.rate_control(cp, rate_sp, s.omega, s.ang_accel, s.ctrl.rate_int, airborne, h), collective))
+    f_target = materialise(ctl.allocate(af.mixer, af.torque_scale, f_max, collective, torque))
     dead = s.crashed | battery_dead(s.soc, s.voltage, af.cells, af.cell_v_cutoff)
     limit = jnp.where(dead, 0.0, dyn.max_rotor_speed_available(af, s.voltage))
     target = f_target.map(lambda f: jnp.minimum(jnp.sqrt(f / af.kf), limit))
