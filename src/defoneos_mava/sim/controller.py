@@ -219,16 +219,17 @@ def attitude_control(cp: ControllerParams, q: Vec, q_sp: Vec, yawspeed_ff: jax.A
     degenerate = (jnp.abs(qd_red[1]) > 1 - 1e-5) | (jnp.abs(qd_red[2]) > 1 - 1e-5)
     qd_red = where(degenerate, q_sp, m3.quat_mul(qd_red, q))
     # q_mix is a pure rotation about z (both share the thrust axis); take MC_YAW_WEIGHT of it.
+    # PX4 writes cos(k acos w) and sin(k asin z); with w >= 0 both angles are the half angle
+    # atan2(z, w) (acos drops its sign, which cos ignores), and one atan2 costs half the two.
     q_mix = m3.quat_canonical(m3.quat_mul(m3.quat_conj(qd_red), q_sp))
-    w = jnp.clip(q_mix[0], -1.0, 1.0)
-    z = jnp.clip(q_mix[3], -1.0, 1.0)
-    zero = jnp.zeros_like(w)
-    yaw_part = Vec(jnp.cos(cp.yaw_weight * jnp.arccos(w)), zero, zero, jnp.sin(cp.yaw_weight * jnp.arcsin(z)))
+    half = jnp.arctan2(q_mix[3], q_mix[0])
+    zero = jnp.zeros_like(half)
+    yaw_part = Vec(jnp.cos(cp.yaw_weight * half), zero, zero, jnp.sin(cp.yaw_weight * half))
     qd = m3.quat_mul(qd_red, yaw_part)
     qe = m3.quat_canonical(m3.quat_mul(m3.quat_conj(q), qd))
     rate_sp = 2.0 * m3.quat_imag(qe) * cp.att_p
     # Yaw-rate feed-forward, expressed in the body frame.
-    rate_sp = rate_sp + m3.rotate_inv(q, Vec(zero, zero, jnp.ones_like(w))) * yawspeed_ff
+    rate_sp = rate_sp + m3.rotate_inv(q, Vec(zero, zero, jnp.ones_like(half))) * yawspeed_ff
     return m3.clip(rate_sp, -cp.rate_max, cp.rate_max)
 
 
