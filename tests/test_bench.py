@@ -63,3 +63,37 @@ def test_a_physics_run_cut_off_keeps_the_rows_it_measured(tmp_path, monkeypatch)
         pass
     (row,) = json.loads((tmp_path / "physics-test.json").read_text())["rows"]
     assert row["drones_per_world"] == 1 and row["drone_ticks_per_s"] > 0
+
+
+def test_the_kernel_trace_puts_each_kernel_in_its_part_of_the_step():
+    # Two labelled parts, the second ten times the work of the first: both are found in the
+    # trace, the heavier one takes more time, and each kernel is named from the HLO.
+    import jax
+    import jax.numpy as jnp
+
+    from defoneos_mava.bench.trace import trace_call
+    from defoneos_mava.envs.core import stage
+
+    def two_parts(x):
+        with stage("light"):
+            y = jnp.sin(x) * 2.0
+        with stage("heavy"):
+            z = y
+            for _ in range(10):
+                z = jnp.cos(z @ x) / 64.0
+        return z
+
+    x = jnp.ones((256, 256)) / 256.0
+    compiled = jax.jit(two_parts).lower(x).compile()
+    summary = trace_call(compiled, (x,), calls=2)
+    stages = summary["stages"]
+    assert {"light", "heavy"} <= set(stages), stages
+    assert stages["heavy"]["us_per_call"] > stages["light"]["us_per_call"] > 0
+    assert all(k["launches_per_call"] > 0 for k in summary["kernels"])
+
+
+def test_the_physics_benchmark_records_the_stage_barriers(tmp_path):
+    main(["physics", "--backends", "jax", "--drones", "2", "--total", "4", "--ticks", "2", "--repeats", "1", "--stage-barriers", "both", "--output", str(tmp_path), "--machine", "test"])
+    rows = json.loads((tmp_path / "physics-test.json").read_text())["rows"]
+    assert [r["stage_barriers"] for r in rows] == [True, False]
+    assert "| stage barriers |" in update_readme(tmp_path).read_text()

@@ -237,3 +237,13 @@ def test_velocity_commands_are_clipped_to_the_offboard_bounds():
     f = Flight("strix")
     s, _ = f.fly(f.start(), np.array([100.0, 0, 0, 0]), ticks=200)
     assert float(s.vel[0, 0]) < 15.0 + 0.3
+
+
+def test_the_stage_barriers_change_the_speed_not_the_flight(airframe):
+    # SimConfig.stage_barriers only decides where XLA may fuse; a manoeuvre flown with and
+    # without it agrees to float rounding (fusion may change the order of a few roundings).
+    cmd = lambda t: np.array([4.0, -3.0, -2.0, 1.0]) if t < 30 else np.array([-2.0, 2.0, 1.0, -1.0])
+    rec = lambda st: np.concatenate([np.asarray(st.pos[0]), np.asarray(st.quat[0])])
+    _, on = Flight(airframe, stage_barriers=True).fly(Flight(airframe).start(), cmd, ticks=60, record=rec)
+    _, off = Flight(airframe, stage_barriers=False).fly(Flight(airframe).start(), cmd, ticks=60, record=rec)
+    assert np.abs(on - off).max() < 1e-3

@@ -38,7 +38,10 @@ def parser() -> argparse.ArgumentParser:
     ph.add_argument("--substeps", type=int, default=10)
     ph.add_argument("--unroll", choices=["off", "on", "both"], default="off")
     ph.add_argument(
-        "--stage-barriers", choices=["off", "on", "both"], default="on", help="materialise the controller's stages (SimConfig.stage_barriers; jax and mjx)"
+        "--stage-barriers",
+        choices=["auto", "off", "on", "both"],
+        default="auto",
+        help="barriers between the controller's stages (SimConfig.stage_barriers; jax and mjx); auto: on for the CPU only",
     )
     ph.add_argument("--repeats", type=int, default=5)
     ph.add_argument("--output", type=Path, default=Path("benchmarks"))
@@ -94,7 +97,7 @@ def run_physics(args: argparse.Namespace) -> dict:
     for b in backends:
         if b not in ("jax", "fused", "mjx"):
             raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax, fused and/or mjx")
-    choice = {"off": [False], "on": [True], "both": [True, False]}
+    choice = {"off": [False], "on": [True], "both": [True, False], "auto": [None]}
     unrolls, barriers = choice[args.unroll], choice[args.stage_barriers]
     rows = []
     for total in args.total:
@@ -120,7 +123,7 @@ def run_physics(args: argparse.Namespace) -> dict:
                     rows.append(row)
                     _write_physics(args, rows)  # after every row, so a run cut off at its limit keeps what it measured
                     print(
-                        f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend == 'fused' else str(stage_barriers):5s} "
+                        f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend == 'fused' else str(row['stage_barriers']):5s} "
                         f"block={block if backend == 'fused' else '-':>4} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",

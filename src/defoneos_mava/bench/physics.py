@@ -18,7 +18,7 @@ from ..sim import simulator as sim
 
 
 def build_run(
-    backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, block: int = 128, stage_barriers: bool = True
+    backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, block: int = 128, stage_barriers: bool | None = None
 ):
     config = sim.SimConfig(n_drones=drones, substeps=substeps, backend=backend, unroll=unroll, fused_block=block, stage_barriers=stage_barriers)
     params = sim.make_params(config, airframe, dt=0.05)
@@ -50,7 +50,7 @@ def measure(
     unroll: bool,
     repeats: int,
     block: int = 128,
-    stage_barriers: bool = True,
+    stage_barriers: bool | None = None,
 ) -> dict[str, Any]:
     from .common import time_call
 
@@ -72,7 +72,7 @@ def measure(
         "ticks": ticks,
         "substeps": substeps,
         "unroll": unroll,
-        "stage_barriers": stage_barriers if backend != "fused" else None,
+        "stage_barriers": sim.stage_barriers_on(sim.SimConfig(n_drones=drones, backend=backend, stage_barriers=stage_barriers)) if backend != "fused" else None,
         "fused_block": block if backend == "fused" else None,
         "compile_s": round(compile_s, 3),
         "median_s": median,

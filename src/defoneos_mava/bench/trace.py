@@ -13,6 +13,7 @@ from __future__ import annotations
 import collections
 import gzip
 import json
+import os
 import re
 import tempfile
 from pathlib import Path
@@ -117,7 +118,16 @@ def summarise(trace: dict, stages: dict[str, str], calls: int) -> dict[str, Any]
         per_stage[k["stage"]]["us_per_call"] += k["us_per_call"]
         per_stage[k["stage"]]["launches_per_call"] += k["launches_per_call"]
     ordered = dict(sorted(per_stage.items(), key=lambda kv: -kv[1]["us_per_call"]))
-    return {"calls": calls, "kernel_us_per_call": sum(k["us_per_call"] for k in kernels), "stages": ordered, "top_kernels": kernels[:40]}
+    return {
+        "calls": calls,
+        "kernel_us_per_call": sum(k["us_per_call"] for k in kernels),
+        "stages": ordered,
+        "kernels": kernels,
+        # XLA's GPU command buffers (CUDA graphs) show in a trace as one name for all their
+        # kernels; run with XLA_FLAGS=--xla_gpu_enable_command_buffer= to see each kernel.
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "event_args_sample": [e.get("args") for e in events[:3]],
+    }
 
 
 def trace_call(compiled, args: tuple, calls: int = 5) -> dict[str, Any]:

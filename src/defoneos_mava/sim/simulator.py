@@ -47,11 +47,11 @@ class SimConfig:
     collisions: bool = True
     unroll: bool = False  # unroll the substep loop (measure before turning on)
     # Materialise each controller stage's outputs (velocity, attitude, rate, allocation) before
-    # the next stage reads them. Without it XLA fuses the whole cascade into every consumer and
-    # recomputes it there: the rotor allocation alone was duplicated for each rotor and state
-    # field, ten times the unique work (docs/physics.md). The fused backend's single kernel has no
-    # such duplication and ignores this.
-    stage_barriers: bool = True
+    # the next stage reads them. Without it XLA's CPU fusion puts the whole cascade into every
+    # consumer and computes it again there (docs/physics.md): 1.6-2.5x slower on the CPU. On a GPU
+    # the barriers cost 8 % and a 9x longer compile, so None (the default) turns them on where JAX's
+    # default backend is the CPU only. The fused backend's single kernel ignores this.
+    stage_barriers: bool | None = None
     fused_block: int = 128  # drones per kernel program in the fused backend
 
     def __post_init__(self) -> None:
@@ -180,11 +180,16 @@ def jax_integrator(config: SimConfig) -> Integrate:
     return lambda q, s, fr: dyn.integrate_euler(q.airframe, s, fr, q.h)
 
 
+def stage_barriers_on(config: SimConfig) -> bool:
+    """Whether this build puts barriers between the controller's stages (``SimConfig.stage_barriers``)."""
+    if config.backend == "fused":
+        return False
+    return config.stage_barriers if config.stage_barriers is not None else jax.default_backend() == "cpu"
+
+
 def _stage_barrier(config: SimConfig):
-    """``lax.optimization_barrier`` between controller stages where ``config`` asks for it."""
-    if config.stage_barriers and config.backend != "fused":
-        return jax.lax.optimization_barrier
-    return lambda values: values
+    """``lax.optimization_barrier`` between controller stages where the build has them."""
+    return jax.lax.optimization_barrier if stage_barriers_on(config) else (lambda values: values)
 
 
 def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[Vec, DroneState]:
