@@ -12,7 +12,9 @@
 set -uo pipefail
 STAGE_LIMITS="${STAGE_LIMITS:-}"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
-wheels=(.wheels-gpu/*.whl); [ -d .wheels-baselines ] && wheels+=(.wheels-baselines/*.whl)
+wheels=(.wheels-gpu/*.whl)
+# A wheel both folders hold (six) once only: pip refuses a double requirement.
+for w in .wheels-baselines/*.whl; do [ -f "$w" ] && [ ! -f ".wheels-gpu/$(basename "$w")" ] && wheels+=("$w"); done
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "${wheels[@]}" >/dev/null 2>&1 || { echo "wheel install failed"; exit 2; }
 export PYTHONPATH="/tmp/site:$PWD/src" PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR="$PWD/.xla-cache"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
