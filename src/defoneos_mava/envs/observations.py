@@ -138,28 +138,26 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     ``present`` (N, M) which of them it may see, and ``flag_a``/``flag_b`` (N, M) the two
     per-pair values of the layout (comms link and report age for friends; identified and
     capture progress for adversaries).
+
+    The order is ``lax.top_k``'s on the negated distance (ties to the lower index, absent ones
+    last), but computed as ranks and a one-hot selection: elementwise work and one reduction,
+    which XLA fuses, where ``top_k`` and six gathers were a sort and a kernel each, the largest
+    part of a GPU env step's observation (benchmarks/README.md).
     """
     m = rel.shape[1]
-    if m < k:  # pad so top_k always has k candidates
-        pad = ((0, 0), (0, k - m))
-        rel, relv = (jnp.pad(a, pad + ((0, 0),)) for a in (rel, relv))
-        present, flag_a, flag_b = (jnp.pad(a, pad) for a in (present, flag_a, flag_b))
     dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1) + 1e-12)
-    _, idx = jax.lax.top_k(jnp.where(present, -dist, -jnp.inf), k)
-    take = lambda a: jnp.take_along_axis(a, idx if a.ndim == 2 else idx[..., None], axis=1)
-    ok = take(present)
-    block = jnp.concatenate(
-        [
-            take(rel) / POS_SCALE,
-            take(relv) / VEL_SCALE,
-            take(dist)[..., None] / POS_SCALE,
-            take(flag_a)[..., None],
-            take(flag_b)[..., None],
-            ok[..., None].astype(jnp.float32),
-        ],
+    key = jnp.where(present, dist, jnp.inf)  # ascending; absent candidates after every present one
+    index = jnp.arange(m)
+    ahead = (key[:, None, :] < key[:, :, None]) | ((key[:, None, :] == key[:, :, None]) & (index[None, None, :] < index[None, :, None]))
+    rank = jnp.sum(ahead, axis=-1)  # (N, M): how many candidates come before each one
+    chosen = rank[:, None, :] == jnp.arange(k)[None, :, None]  # (N, k, M): slot s holds the candidate of rank s
+    features = jnp.concatenate(
+        [rel / POS_SCALE, relv / VEL_SCALE, (dist / POS_SCALE)[..., None], flag_a[..., None], flag_b[..., None], present[..., None].astype(jnp.float32)],
         axis=-1,
-    )
-    return jnp.where(ok[..., None], block, 0.0).reshape(rel.shape[0], k * NEIGHBOUR_WIDTH)
+    )  # (N, M, 10)
+    block = jnp.sum(jnp.where(chosen[..., None], features[:, None], 0.0), axis=2)  # (N, k, 10); a slot past M stays zero
+    ok = block[..., -1:] > 0.5
+    return jnp.where(ok, block, 0.0).reshape(rel.shape[0], k * NEIGHBOUR_WIDTH)
 
 
 def markdown_table() -> str:
