@@ -137,18 +137,33 @@ def run_physics(args: argparse.Namespace) -> dict:
     return result
 
 
+def over_mjx(rows: list[dict]) -> list[dict]:
+    """Each jax or fused row's throughput over MJX's at the same worlds x drones, from the same run."""
+    ratios = []
+    for j in rows:
+        if j["backend"] not in ("jax", "fused") or j["unroll"]:
+            continue
+        same_size = [r for r in rows if r["backend"] == "mjx" and (r["drones_per_world"], r["worlds"]) == (j["drones_per_world"], j["worlds"])]
+        # jax against the MJX build with the same stage barriers; fused (which has none) against the first
+        match = [r for r in same_size if j["backend"] == "fused" or r.get("stage_barriers") == j.get("stage_barriers")][:1]
+        for r in match:
+            ratios.append(
+                {
+                    "backend": j["backend"],
+                    "fused_block": j["fused_block"],
+                    "stage_barriers": j.get("stage_barriers"),
+                    "drones_per_world": r["drones_per_world"],
+                    "worlds": r["worlds"],
+                    "over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"],
+                }
+            )
+    return ratios
+
+
 def _write_physics(args: argparse.Namespace, rows: list[dict]) -> dict:
     """The physics result so far, with the MJX-to-JAX ratios at matched sizes, written out."""
     from .common import environment_record, git_commit, machine_name
 
-    ratios = []
-    for r in rows:
-        if r["backend"] != "mjx":
-            continue
-        for j in rows:
-            same_build = not j["unroll"] and j.get("stage_barriers") in (None, r.get("stage_barriers"))
-            if j["backend"] in ("jax", "fused") and same_build and (j["drones_per_world"], j["worlds"]) == (r["drones_per_world"], r["worlds"]):
-                ratios.append({"backend": j["backend"], "fused_block": j["fused_block"], "drones_per_world": r["drones_per_world"], "worlds": r["worlds"], "over_mjx": j["drone_ticks_per_s"] / r["drone_ticks_per_s"]})
     result = {
         "benchmark": "physics",
         "unit": "drone-ticks/s (one drone, one 50 ms tick, controller and all substeps)",
@@ -157,7 +172,7 @@ def _write_physics(args: argparse.Namespace, rows: list[dict]) -> dict:
         "environment": environment_record(),
         "peak_memory_bytes": peak_device_memory_bytes(),
         "rows": rows,
-        "over_mjx": ratios,
+        "over_mjx": over_mjx(rows),
     }
     write_result(args.output, "physics", result)
     return result

@@ -41,7 +41,8 @@ def physics_table(result: dict) -> str:
     if ratios:
         lines += ["", "Throughput over MJX's at the same worlds x drones, same run:", ""]
         for q in ratios:
-            lines.append(f"- {q['backend']}: {q['over_mjx']:.1f}x at {q['drones_per_world']} drones x {q['worlds']:,} worlds")
+            build = {True: " (stage barriers on both)", False: " (stage barriers off both)"}.get(q.get("stage_barriers"), "")
+            lines.append(f"- {q['backend']}{build}: {q['over_mjx']:.1f}x at {q['drones_per_world']} drones x {q['worlds']:,} worlds")
     return "\n".join(lines)
 
 
