@@ -111,6 +111,37 @@ def test_neighbour_slots_are_nearest_first():
     assert np.all(block.reshape(6, 10)[3:] == 0.0)
 
 
+def _nearest_by_top_k(rel, relv, present, flag_a, flag_b, k):
+    """The selection as it was first written (``lax.top_k`` and gathers): the reference the
+    rank-and-select form must equal, order and ties included."""
+    m = rel.shape[1]
+    if m < k:
+        pad = ((0, 0), (0, k - m))
+        rel, relv = (jnp.pad(a, pad + ((0, 0),)) for a in (rel, relv))
+        present, flag_a, flag_b = (jnp.pad(a, pad) for a in (present, flag_a, flag_b))
+    dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1) + 1e-12)
+    _, idx = jax.lax.top_k(jnp.where(present, -dist, -jnp.inf), k)
+    take = lambda a: jnp.take_along_axis(a, idx if a.ndim == 2 else idx[..., None], axis=1)
+    ok = take(present)
+    parts = [take(rel) / obs.POS_SCALE, take(relv) / obs.VEL_SCALE, take(dist)[..., None] / obs.POS_SCALE, take(flag_a)[..., None], take(flag_b)[..., None], ok[..., None].astype(jnp.float32)]
+    return jnp.where(ok[..., None], jnp.concatenate(parts, axis=-1), 0.0).reshape(rel.shape[0], k * obs.NEIGHBOUR_WIDTH)
+
+
+@pytest.mark.parametrize("n, m, k", [(16, 16, 6), (16, 16, 8), (4, 2, 6), (1, 3, 8)])
+def test_the_nearest_slots_equal_top_k_order_ties_and_empty_slots_included(n, m, k):
+    for seed in range(4):
+        keys = jax.random.split(jax.random.PRNGKey(seed), 5)
+        rel = jax.random.normal(keys[0], (n, m, 3)) * 100.0
+        if seed % 2:
+            rel = jnp.round(rel / 50.0) * 50.0  # many equal distances
+        relv = jax.random.normal(keys[1], (n, m, 3))
+        present = jax.random.uniform(keys[2], (n, m)) > 0.3
+        flag_a, flag_b = jax.random.uniform(keys[3], (n, m)), jax.random.uniform(keys[4], (n, m))
+        got = obs.nearest_block(rel, relv, present, flag_a, flag_b, k)
+        want = _nearest_by_top_k(rel, relv, present, flag_a, flag_b, k)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
 def test_gps_denied_hides_position():
     env, params = make("waypoint-v0")
     state = env.reset(jax.random.PRNGKey(0), params)

@@ -102,7 +102,7 @@ def summarise(trace: dict, stages: dict[str, str], calls: int) -> dict[str, Any]
         key = _normal(name)
         if key not in stages and not on_device:
             continue  # a host span of the executor, not a thunk
-        if key in stages and stages[key] is not None and name.startswith("while") and not on_device:
+        if name.startswith("while") and not on_device:
             continue  # a CPU while loop's span contains its body's thunks: counted there
         kernels.append(
             {
