@@ -154,8 +154,8 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     features = jnp.concatenate(
         [rel / POS_SCALE, relv / VEL_SCALE, (dist / POS_SCALE)[..., None], flag_a[..., None], flag_b[..., None], present[..., None].astype(jnp.float32)],
         axis=-1,
-    )  # (N, M, 10)
-    block = jnp.sum(jnp.where(chosen[..., None], features[:, None], 0.0), axis=2)  # (N, k, 10); a slot past M stays zero
+    ).swapaxes(1, 2)  # (N, 10, M): the candidates on the minor axis, so the selection is a row reduction
+    block = jnp.sum(jnp.where(chosen[:, :, None, :], features[:, None], 0.0), axis=-1)  # (N, k, 10); a slot past M stays zero
     ok = block[..., -1:] > 0.5
     return jnp.where(ok, block, 0.0).reshape(rel.shape[0], k * NEIGHBOUR_WIDTH)
 

@@ -110,4 +110,7 @@ def sense(sp: SensorParams, s: DroneState, key: jax.Array, gravity: float = 9.80
     gyro = s.omega + s.gyro_bias + sp.gyro_std * jax.random.normal(kg, shape)
     specific_force = m3.rotate_inv(q, Vec.of(s.accel - jnp.asarray([0.0, 0.0, gravity]))).stack()
     accel = specific_force + s.accel_bias + sp.accel_std * jax.random.normal(kacc, shape)
-    return Measurement(pos=pos, pos_valid=valid, vel=vel, quat=quat, gyro=gyro, accel=accel, voltage=s.voltage, soc=s.soc)
+    # Materialised once: left to itself XLA fuses the noise (threefry and its inverse error
+    # function) into every consumer of a measured value and draws it again there (each quaternion
+    # component, the observation's concatenation): on a GPU the largest kernels of an env step.
+    return jax.lax.optimization_barrier(Measurement(pos=pos, pos_valid=valid, vel=vel, quat=quat, gyro=gyro, accel=accel, voltage=s.voltage, soc=s.soc))
