@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, ClassVar, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol, get_args
 
 import jax
 import jax.numpy as jnp
@@ -174,7 +174,7 @@ class Task(Protocol):
 
 
 PhysicsBackend = Literal["jax", "fused"]
-PHYSICS_BACKENDS: tuple[str, ...] = ("jax", "fused")  # the env's tick: simulator backends that step a batch of worlds
+PHYSICS_BACKENDS: tuple[str, ...] = get_args(PhysicsBackend)  # the env's tick: simulator backends that step a batch of worlds
 
 
 @dataclasses.dataclass(frozen=True)
