@@ -30,6 +30,8 @@ def parser() -> argparse.ArgumentParser:
     ph = sub.add_parser("physics", help="physics ticks: drone-ticks/s for both backends")
     ph.add_argument("--backends", default="jax,mjx", help="comma list of jax, fused, mjx")
     ph.add_argument("--blocks", type=_ints, default=[128], help="fused backend: drones per kernel program")
+    ph.add_argument("--warps", type=_ints, default=[4], help="fused backend: warps per kernel program (GPU)")
+    ph.add_argument("--trace", action="store_true", help="trace each row's kernels: time per kernel and per part of the tick")
     ph.add_argument("--airframe", default="strix")
     ph.add_argument("--drones", type=_ints, default=[1, 16, 32], help="drones per world")
     ph.add_argument("--total", type=_ints, default=[4096], help="drones in flight (worlds = total / drones)")
@@ -107,15 +109,15 @@ def run_physics(args: argparse.Namespace) -> dict:
                 if backend == "mjx" and drones * worlds > args.mjx_max_total:
                     continue
                 if backend == "jax":
-                    variants = [(u, 128, sb) for u in unrolls for sb in barriers]
+                    variants = [(u, 128, sb, None) for u in unrolls for sb in barriers]
                 elif backend == "fused":
-                    variants = [(False, b, True) for b in args.blocks]
+                    variants = [(False, b, True, w) for b in args.blocks for w in args.warps]
                 else:
-                    variants = [(False, 128, sb) for sb in barriers]
-                for unroll, block, stage_barriers in variants:
+                    variants = [(False, 128, sb, None) for sb in barriers]
+                for unroll, block, stage_barriers, warps in variants:
                     try:
                         row = physics.measure(
-                            backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats, block, stage_barriers
+                            backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats, block, stage_barriers, warps, args.trace
                         )
                     except Exception as err:  # a backend that fails to compile here is reported, not fatal
                         print(f"{backend} drones/world={drones} worlds={worlds}: FAILED {type(err).__name__}: {str(err)[:2000]}", flush=True)
@@ -124,11 +126,14 @@ def run_physics(args: argparse.Namespace) -> dict:
                     _write_physics(args, rows)  # after every row, so a run cut off at its limit keeps what it measured
                     print(
                         f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend == 'fused' else str(row['stage_barriers']):5s} "
-                        f"block={block if backend == 'fused' else '-':>4} drones/world={drones:3d} worlds={worlds:8d} "
+                        f"block={block if backend == 'fused' else '-':>4} warps={warps or '-'} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
                         flush=True,
                     )
+                    if "trace" in row:
+                        parts = ", ".join(f"{k} {v['us_per_call']:.0f} us/{v['launches_per_call']:.0f}" for k, v in row["trace"]["stages"].items())
+                        print(f"      kernels per call: {row['trace']['kernel_us_per_call']:.0f} us ({parts})", flush=True)
     if not rows:
         raise UserError("no benchmark row ran (every backend failed; see the lines above)", field="--backends")
     result = _write_physics(args, rows)

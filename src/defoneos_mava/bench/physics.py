@@ -18,9 +18,20 @@ from ..sim import simulator as sim
 
 
 def build_run(
-    backend: str, airframe: str, drones: int, worlds: int, ticks: int, substeps: int, unroll: bool, block: int = 128, stage_barriers: bool | None = None
+    backend: str,
+    airframe: str,
+    drones: int,
+    worlds: int,
+    ticks: int,
+    substeps: int,
+    unroll: bool,
+    block: int = 128,
+    stage_barriers: bool | None = None,
+    warps: int | None = None,
 ):
-    config = sim.SimConfig(n_drones=drones, substeps=substeps, backend=backend, unroll=unroll, fused_block=block, stage_barriers=stage_barriers)
+    config = sim.SimConfig(
+        n_drones=drones, substeps=substeps, backend=backend, unroll=unroll, fused_block=block, fused_warps=warps, stage_barriers=stage_barriers
+    )
     params = sim.make_params(config, airframe, dt=0.05)
     side = int(jnp.ceil(jnp.sqrt(drones)))
     idx = jnp.arange(drones)
@@ -51,10 +62,15 @@ def measure(
     repeats: int,
     block: int = 128,
     stage_barriers: bool | None = None,
+    warps: int | None = None,
+    trace: bool = False,
 ) -> dict[str, Any]:
+    """One row of the physics benchmark; ``trace`` adds each kernel's time and its part of the
+    tick (``sim.<part>`` labels: inputs, substeps, collisions, and pack/unpack around the fused
+    kernel)."""
     from .common import time_call
 
-    run, state0 = build_run(backend, airframe, drones, worlds, ticks, substeps, unroll, block, stage_barriers)
+    run, state0 = build_run(backend, airframe, drones, worlds, ticks, substeps, unroll, block, stage_barriers, warps)
     t0 = time.perf_counter()
     compiled = run.lower(state0, jax.random.PRNGKey(1)).compile()
     compile_s = time.perf_counter() - t0
@@ -63,7 +79,7 @@ def measure(
     out = compiled(state0, jax.random.PRNGKey(3))
     finite = bool(jnp.all(jnp.isfinite(out.pos)))
     crashed = int(jnp.sum(out.crashed))
-    return {
+    row = {
         "backend": backend,
         "airframe": airframe,
         "drones_per_world": drones,
@@ -74,6 +90,7 @@ def measure(
         "unroll": unroll,
         "stage_barriers": sim.stage_barriers_on(sim.SimConfig(n_drones=drones, backend=backend, stage_barriers=stage_barriers)) if backend != "fused" else None,
         "fused_block": block if backend == "fused" else None,
+        "fused_warps": (warps or 4) if backend == "fused" else None,
         "compile_s": round(compile_s, 3),
         "median_s": median,
         "times_s": times,
@@ -82,3 +99,8 @@ def measure(
         "crashed": crashed,
         "process_peak_memory_bytes": peak_device_memory_bytes(),
     }
+    if trace:
+        from .trace import trace_call
+
+        row["trace"] = trace_call(compiled, (state0, jax.random.PRNGKey(4)), calls=min(repeats, 3))
+    return row

@@ -25,7 +25,7 @@ _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=")
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
 _CALLS = re.compile(r"calls=%?([\w.\-]+)")
-_STAGE = re.compile(r"(?:^|[/(])env\.(\w+)")  # under vmap a label reads vmap(env.<part>)
+_STAGE = re.compile(r"(?:^|[/(])(?:env|sim)\.(\w+)")  # under vmap a label reads vmap(env.<part>); the physics tick alone carries sim.<part>
 UNLABELLED = "unlabelled"
 
 

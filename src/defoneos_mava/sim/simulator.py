@@ -35,6 +35,13 @@ Integrator = Literal["euler", "rk4"]
 MIN_PHYSICS_HZ = 200.0
 
 
+def part(name: str):
+    """Label one part of the tick (``sim.<name>`` in XLA's op names) for a kernel trace
+    (``bench physics --trace``); inside an env step they sit under its ``env.physics``. A label
+    changes no computation."""
+    return jax.named_scope(f"sim.{name}")
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Compile-time choices. Changing any of these recompiles; everything else is data."""
@@ -53,6 +60,7 @@ class SimConfig:
     # default backend is the CPU only. The fused backend's single kernel ignores this.
     stage_barriers: bool | None = None
     fused_block: int = 128  # drones per kernel program in the fused backend
+    fused_warps: int | None = None  # warps per kernel program (None: Pallas' default, 4)
 
     def __post_init__(self) -> None:
         if self.n_drones < 1:
@@ -291,10 +299,13 @@ def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | 
         integrate = jax_integrator(config)
 
     def step(params: SimParams, state: DroneState, command: jax.Array, key: jax.Array) -> DroneState:
-        state, inputs = tick_inputs(config, params, state, command, key)
-        body = lambda _, s: substep(config, integrate, inputs, s)
-        soa = jax.lax.fori_loop(0, config.substeps, body, state_to_soa(state), unroll=config.unroll)
-        return finish_tick(config, params, state_from_soa(soa))
+        with part("inputs"):
+            state, inputs = tick_inputs(config, params, state, command, key)
+        with part("substeps"):
+            body = lambda _, s: substep(config, integrate, inputs, s)
+            soa = jax.lax.fori_loop(0, config.substeps, body, state_to_soa(state), unroll=config.unroll)
+        with part("collisions"):
+            return finish_tick(config, params, state_from_soa(soa))
 
     return step
 
