@@ -33,6 +33,44 @@ def test_fused_matches_the_xla_path():
     assert np.abs(a.pos[:, :, :2]).max() > 0.5  # they really flew
 
 
+def test_fused_matches_the_xla_path_with_parameters_per_world():
+    # As the env flies it: every world its own randomised airframes, wind and density, read by the
+    # kernel where they lie (params_batched); two airframes in one world; drones not a multiple
+    # of the block.
+    from defoneos_mava.sim.airframe import randomization_ranges, randomize
+    from defoneos_mava.sim.environment import calm_environment
+
+    worlds, drones = 5, 3
+    airframes = ["strix", "crazyflie", "strix"]
+    out = {}
+    for backend in ("jax", "fused"):
+        config = sim.SimConfig(n_drones=drones, backend=backend, fused_block=4)
+        base = sim.make_params(config, airframes)
+        ranges = randomization_ranges([sim.load_airframe(a) for a in airframes])
+        keys = jax.random.split(jax.random.PRNGKey(7), worlds)
+
+        def world_params(k, w):
+            env = calm_environment(wind_mean=jnp.array([1.0, -0.5, 0.0]) * w, gust_std=0.8, air_density=1.225 - 0.02 * w)
+            return sim.SimParams(airframe=randomize(base.airframe, ranges, k), controller=base.controller, environment=env, sensors=base.sensors, dt=base.dt)
+
+        params = jax.vmap(world_params)(keys, jnp.arange(worlds, dtype=jnp.float32))
+        pos = jnp.stack([jnp.arange(drones) * 5.0, jnp.zeros(drones), jnp.full((drones,), -10.0)], -1)
+        state = jax.vmap(lambda p: sim.init_state(p, pos))(params)
+        step = jax.jit(sim.make_batched_step(config, airframes, params_batched=True))
+        cmd = jax.random.uniform(jax.random.PRNGKey(1), (worlds, drones, 4), minval=-1.0, maxval=1.0) * jnp.array([3.0, 3.0, 1.0, 0.5])
+        for t in range(10):
+            state = step(params, state, cmd, jax.random.split(jax.random.PRNGKey(t), worlds))
+        out[backend] = jax.device_get(state)
+    a, b = out["jax"], out["fused"]
+    for name in ("pos", "vel", "quat", "omega", "rotor_speed", "gust"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), atol=2e-4, rtol=1e-4, err_msg=name)
+    np.testing.assert_allclose(b.soc, a.soc, atol=1e-6)
+    np.testing.assert_allclose(b.ctrl.vel_int, a.ctrl.vel_int, atol=1e-4)
+    assert (a.crashed == b.crashed).all()
+    spread = np.abs(a.pos[1:] - a.pos[:1]).max()
+    assert spread > 0.05  # the worlds' parameters really differ
+
+
 def test_fused_is_deterministic():
     a, b = run("fused"), run("fused")
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):

@@ -1,10 +1,17 @@
 """The fused backend: a whole control tick of many drones in one Pallas kernel.
 
 The XLA path runs each substep as several kernels, so the state and every intermediate go
-through device memory ten times a tick. Here each kernel program loads a block of drones'
-state and substep inputs once, runs every substep in registers with the very same Python
-functions as the XLA path (``simulator.substep`` on ``Vec`` fields), and writes the state
-once. The slow disturbances before the substeps and collisions after them stay in XLA.
+through device memory ten times a tick. Here each kernel program reads a block of drones' state,
+command and parameters once, builds the substeps' inputs, runs every substep in registers with
+the very same Python functions as the XLA path (``simulator.substep_inputs`` and
+``simulator.substep`` on ``Vec`` fields), and writes the state once. The slow disturbances
+before the substeps (they draw random numbers) and collisions after them stay in XLA.
+
+The kernel reads every array where it lies, in its natural layout: component ``c`` of drone
+``n`` of a ``(worlds, drones, k)`` leaf is element ``n * k + c``, and a parameter shared by
+every world (``params_batched=False``) is read at the drone's index within its world. Packing
+the operands into one array of rows first took as long as the kernel itself (an H100 trace,
+``bench physics --trace``).
 
 On a GPU the kernel compiles through Pallas' Triton backend; elsewhere it runs in Pallas'
 interpreter, which is slow and exists so the CPU test suite checks the same code path.
@@ -12,85 +19,158 @@ interpreter, which is slow and exists so the CPU test suite checks the same code
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
 from ..struct import replace
-from .simulator import (
-    SimConfig,
-    SimParams,
-    finish_tick,
-    jax_integrator,
-    part,
-    state_from_soa,
-    state_to_soa,
-    substep,
-    tick_inputs,
-)
-from .state import DroneState
+from . import controller as ctl
+from .airframe import AirframeParams
+from .environment import advance_disturbances
+from .math3d import Vec
+from .simulator import SimConfig, SimParams, finish_tick, jax_integrator, part, substep, substep_inputs
+from .state import ControllerState, DroneState
 
 BLOCK = 128  # drones per kernel program (one per thread at 4 warps)
 
+# State the substeps never read or write: advanced once a tick, outside the kernel.
+_DISTURBANCES = ("gyro_bias", "accel_bias", "gust", "gps_spoof")
 
-def _to_rows(tree) -> tuple[jax.Array, jax.tree_util.PyTreeDef, list]:
-    """Stack every (worlds, drones) leaf of ``tree`` into one (rows, worlds * drones) float32 array."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    dtypes = [leaf.dtype for leaf in leaves]
-    rows = jnp.stack([leaf.reshape(-1).astype(jnp.float32) for leaf in leaves])
-    return rows, treedef, dtypes
+
+@dataclasses.dataclass(frozen=True)
+class _Operand:
+    """How the kernel finds one array's values for drone ``n``: ``per_drone`` arrays have a
+    drones axis, ``batched`` ones a worlds axis; ``shape`` is what is left per drone (or per
+    world)."""
+
+    per_drone: bool
+    batched: bool
+    shape: tuple[int, ...]
+
+    @property
+    def size(self) -> int:
+        return math.prod(self.shape)
+
+    def offsets(self, world: jax.Array, drone: jax.Array, n: jax.Array) -> jax.Array:
+        """Flat index of component 0 for each drone of the block."""
+        if self.per_drone:
+            return (n if self.batched else drone) * self.size
+        return world * self.size if self.batched else jnp.zeros_like(n)
+
+
+def _operand(array: jax.Array, per_drone: bool, batched: bool) -> _Operand:
+    return _Operand(per_drone, batched, tuple(array.shape[int(batched) + int(per_drone):]))
+
+
+def _soa(shape: tuple[int, ...], components: list[jax.Array]):
+    """The components of one leaf as the physics loop holds it: an array for a scalar, a Vec for
+    a vector, and for a matrix a Vec of its columns, each a Vec over rows (``airframe_to_soa``'s
+    mixer)."""
+    if shape == ():
+        return components[0]
+    if len(shape) == 1:
+        return Vec(*components)
+    rows, cols = shape
+    return Vec(*(Vec(*(components[r * cols + j] for r in range(rows))) for j in range(cols)))
+
+
+def _check_splittable(obj, vector_fields: tuple[str, ...]) -> None:
+    """The kernel builds SoA parameters from each field's shape, so every field with a trailing
+    axis must be one the XLA path splits too (or the mixer, the one matrix)."""
+    for f in dataclasses.fields(obj):
+        if jnp.ndim(getattr(obj, f.name)) >= 2 and f.name not in vector_fields and f.name != "mixer":
+            raise AssertionError(f"{type(obj).__name__}.{f.name} has a trailing axis but is not in VECTOR_FIELDS")
+
+
+def _moving_state(s: DroneState) -> dict[str, jax.Array]:
+    """The state the substeps read and write, by name, crash flags as floats."""
+    moving = {f.name: getattr(s, f.name) for f in dataclasses.fields(s) if f.name not in (*_DISTURBANCES, "ctrl")}
+    moving["crashed"] = moving["crashed"].astype(jnp.float32)
+    return {**moving, "vel_int": s.ctrl.vel_int, "rate_int": s.ctrl.rate_int}
+
+
+def _soa_state(values: dict) -> DroneState:
+    """A DroneState of SoA values for the substeps; the disturbances are not carried (None)."""
+    fields = {k: v for k, v in values.items() if k not in ("vel_int", "rate_int")}
+    fields["crashed"] = fields["crashed"] > 0.5
+    ctrl = ControllerState(vel_int=values["vel_int"], rate_int=values["rate_int"])
+    return DroneState(**fields, **dict.fromkeys(_DISTURBANCES), ctrl=ctrl)
 
 
 def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: int = BLOCK):
     integrate = jax_integrator(config)
     interpret = jax.default_backend() != "gpu"
     compiler_params = None if interpret else pl_triton.CompilerParams(num_warps=config.fused_warps)
+    drones = config.n_drones
+    in_params = 0 if params_batched else None
 
     def step(params: SimParams, states: DroneState, commands: jax.Array, keys: jax.Array) -> DroneState:
         worlds = commands.shape[0]
-        n = worlds * config.n_drones
+        n_total = worlds * drones
         with part("inputs"):
-            states, inputs = jax.vmap(
-                lambda p, s, c, k: tick_inputs(config, p, s, c, k), in_axes=(0 if params_batched else None, 0, 0, 0)
-            )(params, states, commands, keys)
-        with part("pack"):
-            soa = state_to_soa(states)
-            state_rows, state_def, state_dtypes = _to_rows(soa)
-            input_rows, input_def, _ = _to_rows(inputs)
-            padded = -(-n // block) * block
-            pad = ((0, 0), (0, padded - n))
-            state_rows = jnp.pad(state_rows, pad, mode="edge")
-            input_rows = jnp.pad(input_rows, pad, mode="edge")
-        n_state = state_rows.shape[0]
+            states = jax.vmap(lambda p, s, k: advance_disturbances(p.environment, s, k, p.dt), in_axes=(in_params, 0, 0))(params, states, keys)
+        first = params if not params_batched else jax.tree_util.tree_map(lambda a: a[0], params)
+        _check_splittable(first.airframe, AirframeParams.VECTOR_FIELDS)
+        _check_splittable(first.controller, ctl.ControllerParams.VECTOR_FIELDS)
 
-        def kernel(state_ref, input_ref, out_ref):
-            s = jax.tree_util.tree_unflatten(state_def, [state_ref[i, :] for i in range(n_state)])
-            s = replace(s, crashed=s.crashed > 0.5)
-            q = jax.tree_util.tree_unflatten(input_def, [input_ref[i, :] for i in range(input_ref.shape[0])])
+        # Every operand with where the kernel finds it: (group, field) -> (array, layout).
+        moving = _moving_state(states)
+        env = params.environment
+        operands: dict[tuple[str, str], tuple[jax.Array, _Operand]] = {}
+        for name, array in moving.items():
+            operands["state", name] = array, _operand(array, per_drone=True, batched=True)
+        for group, obj in (("airframe", params.airframe), ("controller", params.controller)):
+            for f in dataclasses.fields(obj):
+                array = getattr(obj, f.name)
+                operands[group, f.name] = array, _operand(array, per_drone=True, batched=params_batched)
+        operands["tick", "command"] = commands, _operand(commands, per_drone=True, batched=True)
+        operands["tick", "gust"] = states.gust, _operand(states.gust, per_drone=True, batched=True)
+        for name, array in (("wind_mean", env.wind_mean), ("air_density", env.air_density), ("dt", params.dt)):
+            operands["tick", name] = array, _operand(array, per_drone=False, batched=params_batched)
+        keys_in = list(operands)
+        state_names = list(moving)
+
+        def kernel(*refs):
+            in_refs, out_refs = refs[: len(keys_in)], refs[len(keys_in) :]
+            n = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
+            valid = n < n_total
+            world, drone = n // drones, n % drones
+            v = {}
+            for key, ref in zip(keys_in, in_refs, strict=True):
+                op = operands[key][1]
+                base = op.offsets(world, drone, n)
+                v[key] = _soa(op.shape, [pl_triton.load(ref.at[base + c], mask=valid, other=0.0) for c in range(op.size)])
+            af = AirframeParams(**{f.name: v["airframe", f.name] for f in dataclasses.fields(AirframeParams)})
+            controller = ctl.ControllerParams(**{f.name: v["controller", f.name] for f in dataclasses.fields(ctl.ControllerParams)})
+            wind = v["tick", "wind_mean"] + v["tick", "gust"]
+            q = substep_inputs(config, af, controller, v["tick", "command"], wind, v["tick", "dt"], v["tick", "air_density"])
+            s = _soa_state({name: v["state", name] for name in state_names})
             s = jax.lax.fori_loop(0, config.substeps, lambda _, x: substep(config, integrate, q, x), s)
-            s = replace(s, crashed=s.crashed.astype(jnp.float32))
-            for i, leaf in enumerate(jax.tree_util.tree_leaves(s)):
-                out_ref[i, :] = leaf
+            out = _moving_state(s)
+            for ref, name in zip(out_refs, state_names, strict=True):
+                value = out[name]
+                base = n * operands["state", name][1].size
+                for c, component in enumerate(value if isinstance(value, Vec) else [value]):
+                    pl_triton.store(ref.at[base + c], component, mask=valid)
 
         with part("substeps"):
             out = pl.pallas_call(
                 kernel,
-                out_shape=jax.ShapeDtypeStruct(state_rows.shape, jnp.float32),
-                grid=(padded // block,),
-                in_specs=[
-                    pl.BlockSpec((n_state, block), lambda i: (0, i)),
-                    pl.BlockSpec((input_rows.shape[0], block), lambda i: (0, i)),
-                ],
-                out_specs=pl.BlockSpec((n_state, block), lambda i: (0, i)),
+                out_shape=[jax.ShapeDtypeStruct((n_total * operands["state", k][1].size,), jnp.float32) for k in state_names],
+                grid=(pl.cdiv(n_total, block),),
                 interpret=interpret,
                 compiler_params=compiler_params,
-            )(state_rows, input_rows)
+            )(*(jnp.asarray(operands[k][0], jnp.float32).reshape(-1) for k in keys_in))
         with part("unpack"):
-            leaves = [out[i, :n].reshape(worlds, config.n_drones).astype(dt) for i, dt in enumerate(state_dtypes)]
-            states = state_from_soa(jax.tree_util.tree_unflatten(state_def, leaves))
+            new = {k: o.reshape(moving[k].shape) for k, o in zip(state_names, out, strict=True)}
+            ctrl = ControllerState(vel_int=new.pop("vel_int"), rate_int=new.pop("rate_int"))
+            new["crashed"] = new["crashed"] > 0.5
+            states = replace(states, ctrl=ctrl, **new)
         with part("collisions"):
-            return jax.vmap(lambda p, s: finish_tick(config, p, s), in_axes=(0 if params_batched else None, 0))(params, states)
+            return jax.vmap(lambda p, s: finish_tick(config, p, s), in_axes=(in_params, 0))(params, states)
 
     return step
-

@@ -226,13 +226,36 @@ def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[V
     return target, replace(s, ctrl=replace(s.ctrl, vel_int=vel_int, rate_int=rate_int))
 
 
-def clip_command(config: SimConfig, command: jax.Array) -> jax.Array:
+def clip_command(config: SimConfig, command: Vec) -> Vec:
+    """The setpoint within the action mode's bounds (``command`` split by component)."""
     if config.action_mode == "velocity":
-        return ctl.clip_velocity_command(command)
-    return command.at[..., 0].set(jnp.clip(command[..., 0], 0.0, 1.0))
+        return Vec(*(jnp.clip(c, -b, b) for c, b in zip(command, ctl.VELOCITY_BOUNDS, strict=True)))
+    return Vec(jnp.clip(command[0], 0.0, 1.0), *command[1:])
 
 
 StepFn = Callable[[SimParams, DroneState, jax.Array, jax.Array], DroneState]
+
+
+def substep_inputs(config: SimConfig, af: AirframeParams, controller: ctl.ControllerParams, command: Vec, wind: Vec, dt: jax.Array, air_density: jax.Array) -> SubstepInputs:
+    """The loop invariants of one tick's substeps from SoA parameters (``airframe_to_soa``, the
+    controller's vector fields split) and per-drone ``dt`` and ``air_density``. The XLA path and
+    the fused kernel both build their inputs here."""
+    h = dt / config.substeps
+    f_max = af.kf * af.max_rotor_speed**2
+    return SubstepInputs(
+        airframe=af,
+        controller=controller,
+        command=clip_command(config, command),
+        wind=wind,
+        h=h,
+        air_density=air_density,
+        alpha_up=1.0 - jnp.exp(-h / af.tau_up),
+        alpha_down=1.0 - jnp.exp(-h / af.tau_down),
+        # (a vacuum, air_density = 0, is allowed in tests: rotors there make no thrust to pay for)
+        inv_disc_speed=1.0 / jnp.sqrt(jnp.maximum(2.0 * air_density * af.rotor_area, 1e-9)),
+        f_max=f_max,
+        thr_hover=ctl.hover_thrust(controller, af.mass, 4.0 * f_max),
+    )
 
 
 def tick_inputs(config: SimConfig, params: SimParams, state: DroneState, command: jax.Array, key: jax.Array) -> tuple[DroneState, SubstepInputs]:
@@ -240,24 +263,14 @@ def tick_inputs(config: SimConfig, params: SimParams, state: DroneState, command
     env = params.environment
     n = config.n_drones
     state = advance_disturbances(env, state, key, params.dt)
-    af = airframe_to_soa(params.airframe)
-    h = jnp.broadcast_to(params.dt / config.substeps, (n,))
-    rho = jnp.broadcast_to(env.air_density, (n,))
-    controller = m3.split_fields(params.controller, ctl.ControllerParams.VECTOR_FIELDS)
-    f_max = af.kf * af.max_rotor_speed**2
-    inputs = SubstepInputs(
-        airframe=af,
-        controller=controller,
-        command=Vec.of(clip_command(config, command)),
-        wind=Vec.of(wind_at(env, state)),
-        h=h,
-        air_density=rho,
-        alpha_up=1.0 - jnp.exp(-h / af.tau_up),
-        alpha_down=1.0 - jnp.exp(-h / af.tau_down),
-        # (a vacuum, air_density = 0, is allowed in tests: rotors there make no thrust to pay for)
-        inv_disc_speed=1.0 / jnp.sqrt(jnp.maximum(2.0 * rho * af.rotor_area, 1e-9)),
-        f_max=f_max,
-        thr_hover=ctl.hover_thrust(controller, af.mass, 4.0 * f_max),
+    inputs = substep_inputs(
+        config,
+        airframe_to_soa(params.airframe),
+        m3.split_fields(params.controller, ctl.ControllerParams.VECTOR_FIELDS),
+        Vec.of(command),
+        Vec.of(wind_at(env, state)),
+        jnp.broadcast_to(params.dt, (n,)),
+        jnp.broadcast_to(env.air_density, (n,)),
     )
     return state, inputs
 
