@@ -144,7 +144,7 @@ def limit_tilt(body_unit: Vec, cos_max: jax.Array, sin_max: jax.Array) -> Vec:
     rej = Vec(body_unit.x, body_unit.y, zero)
     rej_n = rej.norm()
     degenerate = rej_n < 1e-9
-    rej = where(degenerate, Vec(jnp.ones_like(c), zero, zero), rej / jnp.where(degenerate, 1.0, rej_n))
+    rej = where(degenerate, Vec(jnp.ones_like(c), zero, zero), rej * (1.0 / jnp.where(degenerate, 1.0, rej_n)))
     on_cone = Vec(sin_max * rej.x, sin_max * rej.y, cos_max + zero)
     return where(c >= cos_max, body_unit, on_cone)
 
@@ -169,7 +169,7 @@ def velocity_control(
     # _accelerationControl: tilt from the horizontal demand, collective from the vertical.
     body_z = m3.normalize(Vec(-acc_sp.x, -acc_sp.y, jnp.full_like(acc_sp.x, G)))
     body_z = limit_tilt(body_z, cp.cos_tilt_max, cp.sin_tilt_max)
-    collective = acc_sp.z * (thr_hover / G) - thr_hover
+    collective = acc_sp.z * (thr_hover * (1.0 / G)) - thr_hover
     collective = jnp.minimum(collective / body_z.z, -cp.thr_min)
     thr_sp = body_z * collective
 
@@ -246,7 +246,7 @@ def rate_control(
     err = rate_sp - omega
     torque = cp.rate_p * err + rate_int - cp.rate_d * ang_accel + cp.rate_ff * rate_sp
     # PX4 lowers the I gain as the error grows, so large manoeuvres do not wind it up.
-    i_factor = err.map(lambda e: jnp.maximum(0.0, 1.0 - (e / math.radians(400.0)) ** 2))
+    i_factor = err.map(lambda e: jnp.maximum(0.0, 1.0 - (e * (1.0 / math.radians(400.0))) ** 2))
     new_int = m3.clip(rate_int + i_factor * cp.rate_i * err * h, -cp.rate_int_lim, cp.rate_int_lim)
     return m3.clip(torque, -1.0, 1.0), where(airborne, new_int, rate_int)
 
@@ -268,8 +268,10 @@ def allocate(mixer: Vec, torque_scale: Vec, f_max: jax.Array, collective: jax.Ar
     k_lo = jnp.where(rp_lo < 0, c / jnp.maximum(-rp_lo, 1e-12), 1.0)
     u = rp * jnp.clip(jnp.minimum(k_hi, k_lo), 0.0, 1.0) + c
 
+    # How much of its yaw share each rotor can take: up to full thrust or down to none (one
+    # divide per rotor, not one per side).
     room = zip_map(
-        lambda ui, yi: jnp.where(yi > 0, (f_max - ui) / jnp.maximum(yi, 1e-12), jnp.where(yi < 0, ui / jnp.maximum(-yi, 1e-12), jnp.inf)),
+        lambda ui, yi: jnp.where(yi > 0, f_max - ui, jnp.where(yi < 0, ui, jnp.inf)) / jnp.maximum(jnp.abs(yi), 1e-12),
         u,
         yaw,
     )

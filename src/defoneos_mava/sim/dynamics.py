@@ -61,7 +61,7 @@ def integrate_quat(q: Vec, omega: Vec, h: jax.Array) -> Vec:
 
 def integrate_euler(af: AirframeParams, s: DroneState, fr: Forces, h: jax.Array) -> DroneState:
     """Semi-implicit (symplectic) Euler: velocities first, positions with the new velocities."""
-    accel = fr.force_world / af.mass
+    accel = fr.force_world * (1.0 / af.mass)
     ang_accel = angular_acceleration(af, s.omega, fr.torque_body)
     vel = s.vel + accel * h
     omega = s.omega + ang_accel * h

@@ -146,7 +146,9 @@ def cross(a: Vec, b: Vec) -> Vec:
 
 
 def normalize(a: Vec, eps: float = 1e-12) -> Vec:
-    return a / jnp.maximum(a.norm(), eps)
+    # One reciprocal square root and a multiply per component: a divide is several instructions
+    # on a GPU and the slowest arithmetic on a CPU.
+    return a * jax.lax.rsqrt(jnp.maximum(a.dot(a), eps * eps))
 
 
 # quaternions: Vec(w, x, y, z)
@@ -168,7 +170,7 @@ def quat_conj(q: Vec) -> Vec:
 
 
 def quat_normalize(q: Vec) -> Vec:
-    return q / q.norm()
+    return q * jax.lax.rsqrt(q.dot(q))
 
 
 def quat_canonical(q: Vec) -> Vec:
@@ -205,8 +207,8 @@ def heading(q: Vec) -> tuple[jax.Array, jax.Array]:
     r10 = 2 * (x * y + w * z)
     n = jnp.sqrt(r00 * r00 + r10 * r10)
     ok = n > 1e-9
-    safe = jnp.where(ok, n, 1.0)
-    return jnp.where(ok, r00 / safe, 1.0), jnp.where(ok, r10 / safe, 0.0)
+    inv = 1.0 / jnp.where(ok, n, 1.0)
+    return jnp.where(ok, r00 * inv, 1.0), jnp.where(ok, r10 * inv, 0.0)
 
 
 def yaw_of(q: Vec) -> jax.Array:

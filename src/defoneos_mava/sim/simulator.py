@@ -222,7 +222,8 @@ def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[V
     f_target = materialise(ctl.allocate(af.mixer, af.torque_scale, f_max, collective, torque))
     dead = s.crashed | battery_dead(s.soc, s.voltage, af.cells, af.cell_v_cutoff)
     limit = jnp.where(dead, 0.0, dyn.max_rotor_speed_available(af, s.voltage))
-    target = f_target.map(lambda f: jnp.minimum(jnp.sqrt(f / af.kf), limit))
+    inv_kf = 1.0 / af.kf
+    target = f_target.map(lambda f: jnp.minimum(jnp.sqrt(f * inv_kf), limit))
     return target, replace(s, ctrl=replace(s.ctrl, vel_int=vel_int, rate_int=rate_int))
 
 
