@@ -140,9 +140,10 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     capture progress for adversaries).
 
     The order is ``lax.top_k``'s on the negated distance (ties to the lower index, absent ones
-    last), but computed as ranks and a one-hot selection: elementwise work and one reduction,
-    which XLA fuses, where ``top_k`` and six gathers were a sort and a kernel each, the largest
-    part of a GPU env step's observation (benchmarks/README.md).
+    last), computed as ranks: each slot's candidate is the one of that rank (a small integer
+    reduction), and its ten values are gathered. ``top_k`` and six gathers were a sort and a
+    kernel each on a GPU; a one-hot selection of all ten values was four reductions, two
+    transposes and the largest part of a ``bvr-v0`` step's observation (benchmarks/README.md).
     """
     m = rel.shape[1]
     dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1) + 1e-12)
@@ -151,12 +152,13 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     ahead = (key[:, None, :] < key[:, :, None]) | ((key[:, None, :] == key[:, :, None]) & (index[None, None, :] < index[None, :, None]))
     rank = jnp.sum(ahead, axis=-1)  # (N, M): how many candidates come before each one
     chosen = rank[:, None, :] == jnp.arange(k)[None, :, None]  # (N, k, M): slot s holds the candidate of rank s
+    pick = jnp.sum(jnp.where(chosen, index, 0), axis=-1)  # (N, k); a slot past M picks 0 and is emptied below
     features = jnp.concatenate(
         [rel / POS_SCALE, relv / VEL_SCALE, (dist / POS_SCALE)[..., None], flag_a[..., None], flag_b[..., None], present[..., None].astype(jnp.float32)],
         axis=-1,
-    ).swapaxes(1, 2)  # (N, 10, M): the candidates on the minor axis, so the selection is a row reduction
-    block = jnp.sum(jnp.where(chosen[:, :, None, :], features[:, None], 0.0), axis=-1)  # (N, k, 10); a slot past M stays zero
-    ok = block[..., -1:] > 0.5
+    )  # (N, M, 10)
+    block = jnp.take_along_axis(features, pick[..., None], axis=1)  # (N, k, 10)
+    ok = (jnp.arange(k) < m)[None, :, None] & (block[..., -1:] > 0.5)
     return jnp.where(ok, block, 0.0).reshape(rel.shape[0], k * NEIGHBOUR_WIDTH)
 
 
