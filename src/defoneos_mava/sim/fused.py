@@ -162,6 +162,9 @@ def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: i
                 kernel,
                 out_shape=[jax.ShapeDtypeStruct((n_total * operands["state", k][1].size,), jnp.float32) for k in state_names],
                 grid=(pl.cdiv(n_total, block),),
+                # Each program reads its drones' state before it writes them, so the new state can
+                # go where the old one was: no buffers to allocate and copy into a scan's carry.
+                input_output_aliases={i: i for i in range(len(state_names))},
                 interpret=interpret,
                 compiler_params=compiler_params,
             )(*(jnp.asarray(operands[k][0], jnp.float32).reshape(-1) for k in keys_in))
