@@ -147,7 +147,9 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     """
     m = rel.shape[1]
     dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1) + 1e-12)
-    key = jnp.where(present, dist, jnp.inf)  # ascending; absent candidates after every present one
+    # Materialised once: otherwise XLA computes each candidate's distance (and whatever decided
+    # its presence) again for every pair it is compared in.
+    key = jax.lax.optimization_barrier(jnp.where(present, dist, jnp.inf))  # ascending; absent candidates after every present one
     index = jnp.arange(m)
     ahead = (key[:, None, :] < key[:, :, None]) | ((key[:, None, :] == key[:, :, None]) & (index[None, None, :] < index[None, :, None]))
     rank = jnp.sum(ahead, axis=-1)  # (N, M): how many candidates come before each one
