@@ -26,15 +26,17 @@ def _barriers(row: dict) -> str:
     return {True: "yes", False: "no", None: "no"}[row.get("stage_barriers")]
 
 
-def physics_table(result: dict) -> str:
+def physics_table(result: dict, title: str | None = None) -> str:
     first = result["rows"][0]
-    lines = _heading(result, result["machine"], f"airframe `{first['airframe']}`; {first['substeps']} substeps per 50 ms tick.") + [
-        "| backend | block | unrolled | stage barriers | drones/world | worlds | drones in flight | drone-ticks/s | peak device memory | compile s |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    lines = _heading(result, title or result["machine"], f"airframe `{first['airframe']}`; {first['substeps']} substeps per 50 ms tick.") + [
+        "| backend | block | warps | unrolled | stage barriers | drones/world | worlds | drones in flight | drone-ticks/s | peak device memory | compile s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in result["rows"]:
+        # rows measured before the warps option ran Pallas' default of 4
+        warps = (r.get("fused_warps") or 4) if r["backend"] == "fused" else ""
         lines.append(
-            f"| {r['backend']} | {r.get('fused_block') or ''} | {'yes' if r['unroll'] else 'no'} | {_barriers(r)} | {r['drones_per_world']} | "
+            f"| {r['backend']} | {r.get('fused_block') or ''} | {warps} | {'yes' if r['unroll'] else 'no'} | {_barriers(r)} | {r['drones_per_world']} | "
             f"{r['worlds']:,} | {r['drones_in_flight']:,} | {r['drone_ticks_per_s']:.3g} | {_memory(r)} | {r['compile_s']:.1f} |"
         )
     ratios = result.get("over_mjx") or [{"backend": "jax", **q, "over_mjx": q["jax_over_mjx"]} for q in result.get("jax_over_mjx", [])]
@@ -46,8 +48,8 @@ def physics_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def env_table(result: dict) -> str:
-    lines = _heading(result, f"env: {result['machine']}", "random actions, auto-reset on.") + [
+def env_table(result: dict, title: str | None = None) -> str:
+    lines = _heading(result, f"env: {title or result['machine']}", "random actions, auto-reset on.") + [
         "| env id | physics | agents | worlds | agent-steps/s | drone-ticks/s | peak device memory | compile s |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -66,9 +68,9 @@ def _memory(row: dict) -> str:
     return f"{peak / 1e9:.2f} GB" if peak else "-"
 
 
-def train_table(result: dict) -> str:
+def train_table(result: dict, title: str | None = None) -> str:
     first = result["rows"][0]
-    lines = _heading(result, f"train: {result['machine']}", f"MAPPO, rollout {first['rollout_len']}, {first['epochs']} epochs x {first['minibatches']} minibatches per update.") + [
+    lines = _heading(result, f"train: {title or result['machine']}", f"MAPPO, rollout {first['rollout_len']}, {first['epochs']} epochs x {first['minibatches']} minibatches per update.") + [
         "| env id | physics | agents | adversaries | worlds | agent-steps/s | drone-ticks/s | peak device memory | compile s |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -80,9 +82,9 @@ def train_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def baseline_table(result: dict) -> str:
+def baseline_table(result: dict, title: str | None = None) -> str:
     """Other simulators beside ours at the same worlds x drones: their rate, ours, the ratio."""
-    lines = _heading(result, f"baseline: {result['machine']}", "each simulator timed in the same process as our `jax` backend; what each computes per tick is under Baselines above.") + [
+    lines = _heading(result, f"baseline: {title or result['machine']}", "each simulator timed in the same process as our `jax` backend; what each computes per tick is under Baselines above.") + [
         "| simulator | device | drones/world | worlds | drones in flight | their drone-ticks/s | ours | ours / theirs |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -97,10 +99,12 @@ def baseline_table(result: dict) -> str:
 
 
 def render(bench_dir: Path) -> str:
-    parts = [physics_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("physics-*.json"))]
-    parts += [env_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("env-*.json"))]
-    parts += [train_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("train-*.json"))]
-    parts += [baseline_table(json.loads(p.read_text())) for p in sorted(bench_dir.glob("baseline-*.json"))]
+    """Every result file's table, titled by its name without the benchmark's prefix (so two
+    files of one machine, say with a suffix naming what differs, get two titles)."""
+    parts = []
+    for kind, table in (("physics", physics_table), ("env", env_table), ("train", train_table), ("baseline", baseline_table)):
+        for p in sorted(bench_dir.glob(f"{kind}-*.json")):
+            parts.append(table(json.loads(p.read_text()), p.stem.removeprefix(f"{kind}-")))
     return "\n\n".join(parts)
 
 
