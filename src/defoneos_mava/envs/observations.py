@@ -140,21 +140,28 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     capture progress for adversaries).
 
     The order is ``lax.top_k``'s on the negated distance (ties to the lower index, absent ones
-    last), computed as ranks: each slot's candidate is the one of that rank (a small integer
-    reduction), and its ten values are gathered. ``top_k`` and six gathers were a sort and a
-    kernel each on a GPU; a one-hot selection of all ten values was four reductions, two
-    transposes and the largest part of a ``bvr-v0`` step's observation (benchmarks/README.md).
+    last), computed as ranks: each slot's candidate is the one of that rank, and its ten values
+    are gathered. ``top_k`` and six gathers were a sort and a kernel each on a GPU; a one-hot
+    selection of all ten values was four reductions, two transposes and the largest part of a
+    ``bvr-v0`` step's observation (benchmarks/README.md).
     """
     m = rel.shape[1]
-    dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1) + 1e-12)
+    dist = jnp.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2 + 1e-12)  # not a reduction over a 3-wide axis
     # Materialised once: otherwise XLA computes each candidate's distance (and whatever decided
     # its presence) again for every pair it is compared in.
     key = jax.lax.optimization_barrier(jnp.where(present, dist, jnp.inf))  # ascending; absent candidates after every present one
     index = jnp.arange(m)
-    ahead = (key[:, None, :] < key[:, :, None]) | ((key[:, None, :] == key[:, :, None]) & (index[None, None, :] < index[None, :, None]))
-    rank = jnp.sum(ahead, axis=-1)  # (N, M): how many candidates come before each one
-    chosen = rank[:, None, :] == jnp.arange(k)[None, :, None]  # (N, k, M): slot s holds the candidate of rank s
-    pick = jnp.sum(jnp.where(chosen, index, 0), axis=-1)  # (N, k); a slot past M picks 0 and is emptied below
+    # The ranks and each slot's pick as sums over the candidates written out one by one: m
+    # elementwise terms that fuse into one kernel, where a reduction over a 16-wide minor axis
+    # was a reduction kernel of its own, the slowest of an observation on a GPU.
+    rank = jnp.zeros(key.shape, jnp.int32)  # (N, M): how many candidates come before each one
+    for j in range(m):
+        before = (key[:, j : j + 1] < key) | ((key[:, j : j + 1] == key) & (j < index)[None, :])
+        rank = rank + before.astype(jnp.int32)
+    slots = jnp.arange(k)[None, :]
+    pick = jnp.zeros((key.shape[0], k), jnp.int32)  # (N, k): slot s holds the candidate of rank s; past M it picks 0, emptied below
+    for j in range(m):
+        pick = pick + jnp.where(rank[:, j : j + 1] == slots, j, 0)
     features = jnp.concatenate(
         [rel / POS_SCALE, relv / VEL_SCALE, (dist / POS_SCALE)[..., None], flag_a[..., None], flag_b[..., None], present[..., None].astype(jnp.float32)],
         axis=-1,
