@@ -116,9 +116,8 @@ def run_physics(args: argparse.Namespace) -> dict:
                     variants = [(False, 128, sb, None) for sb in barriers]
                 for unroll, block, stage_barriers, warps in variants:
                     try:
-                        row = physics.measure(
-                            backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, args.repeats, block, stage_barriers, warps, args.trace
-                        )
+                        spec = physics.Row(backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, block, stage_barriers, warps)
+                        row = physics.measure(spec, args.repeats, args.trace)
                     except Exception as err:  # a backend that fails to compile here is reported, not fatal
                         print(f"{backend} drones/world={drones} worlds={worlds}: FAILED {type(err).__name__}: {str(err)[:2000]}", flush=True)
                         continue
@@ -222,7 +221,7 @@ def run_baseline(args: argparse.Namespace) -> dict:
             worlds = max(1, total // drones)
             # Ours first, then each simulator, in this one process: the ratio's two numbers share
             # the machine's state (load, clocks, thermal) as closely as a run can make them.
-            ours = physics.measure("jax", args.airframe, drones, worlds, args.ticks, args.substeps, False, args.repeats)
+            ours = physics.measure(physics.Row("jax", args.airframe, drones, worlds, args.ticks, args.substeps), args.repeats)
             ours_rows.append(ours)
             print(f"ours (jax)  drones/world={drones:3d} worlds={worlds:8d}  {ours['drone_ticks_per_s']:.3e} drone-ticks/s (finite={ours['finite']})", flush=True)
             for sim in sims:
