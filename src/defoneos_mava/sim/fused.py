@@ -101,6 +101,24 @@ def _soa_state(values: dict) -> DroneState:
     return DroneState(**fields, **dict.fromkeys(_DISTURBANCES), ctrl=ctrl)
 
 
+def _operands(
+    moving: dict[str, jax.Array], params: SimParams, gust: jax.Array, commands: jax.Array, params_batched: bool
+) -> dict[tuple[str, str], tuple[jax.Array, _Operand]]:
+    """Every array the kernel reads, with where it finds each drone's values: (group, field) ->
+    (array, layout). The moving state comes first, in the order the kernel writes it back."""
+    operands = {("state", name): (array, _operand(array, per_drone=True, batched=True)) for name, array in moving.items()}
+    for group, obj in (("airframe", params.airframe), ("controller", params.controller)):
+        for f in dataclasses.fields(obj):
+            array = getattr(obj, f.name)
+            operands[group, f.name] = array, _operand(array, per_drone=True, batched=params_batched)
+    operands["tick", "command"] = commands, _operand(commands, per_drone=True, batched=True)
+    operands["tick", "gust"] = gust, _operand(gust, per_drone=True, batched=True)
+    env = params.environment
+    for name, array in (("wind_mean", env.wind_mean), ("air_density", env.air_density), ("dt", params.dt)):
+        operands["tick", name] = array, _operand(array, per_drone=False, batched=params_batched)
+    return operands
+
+
 def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: int = BLOCK):
     integrate = jax_integrator(config)
     interpret = jax.default_backend() != "gpu"
@@ -117,20 +135,8 @@ def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: i
         _check_splittable(first.airframe, AirframeParams.VECTOR_FIELDS)
         _check_splittable(first.controller, ctl.ControllerParams.VECTOR_FIELDS)
 
-        # Every operand with where the kernel finds it: (group, field) -> (array, layout).
         moving = _moving_state(states)
-        env = params.environment
-        operands: dict[tuple[str, str], tuple[jax.Array, _Operand]] = {}
-        for name, array in moving.items():
-            operands["state", name] = array, _operand(array, per_drone=True, batched=True)
-        for group, obj in (("airframe", params.airframe), ("controller", params.controller)):
-            for f in dataclasses.fields(obj):
-                array = getattr(obj, f.name)
-                operands[group, f.name] = array, _operand(array, per_drone=True, batched=params_batched)
-        operands["tick", "command"] = commands, _operand(commands, per_drone=True, batched=True)
-        operands["tick", "gust"] = states.gust, _operand(states.gust, per_drone=True, batched=True)
-        for name, array in (("wind_mean", env.wind_mean), ("air_density", env.air_density), ("dt", params.dt)):
-            operands["tick", name] = array, _operand(array, per_drone=False, batched=params_batched)
+        operands = _operands(moving, params, states.gust, commands, params_batched)
         keys_in = list(operands)
         state_names = list(moving)
 
