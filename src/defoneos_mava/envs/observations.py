@@ -147,8 +147,9 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     """
     m = rel.shape[1]
     dist = jnp.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2 + 1e-12)  # not a reduction over a 3-wide axis
-    # Materialised once: otherwise XLA computes each candidate's distance (and whatever decided
-    # its presence) again for every pair it is compared in.
+    # Materialised once, so that the m comparisons below read each candidate's key rather than
+    # leave XLA free to recompute its distance and presence in each (measured no faster on an
+    # H200 at 8d8c3cb; it keeps the work from depending on XLA's fusion choices).
     key = jax.lax.optimization_barrier(jnp.where(present, dist, jnp.inf))  # ascending; absent candidates after every present one
     index = jnp.arange(m)
     # The ranks and each slot's pick as sums over the candidates written out one by one: m

@@ -278,6 +278,3 @@ def allocate(mixer: Vec, torque_scale: Vec, f_max: jax.Array, collective: jax.Ar
     s = jnp.clip(room.min(), 0.0, 1.0)
     return m3.clip(u + yaw * s, 0.0, f_max)
 
-
-def clip_velocity_command(cmd: jax.Array) -> jax.Array:
-    return jnp.clip(cmd, -jnp.asarray(VELOCITY_BOUNDS), jnp.asarray(VELOCITY_BOUNDS))

@@ -147,7 +147,7 @@ def cross(a: Vec, b: Vec) -> Vec:
 
 def normalize(a: Vec, eps: float = 1e-12) -> Vec:
     # One reciprocal square root and a multiply per component: a divide is several instructions
-    # on a GPU and the slowest arithmetic on a CPU.
+    # on a GPU and among the slowest arithmetic on a CPU.
     return a * jax.lax.rsqrt(jnp.maximum(a.dot(a), eps * eps))
 
 
