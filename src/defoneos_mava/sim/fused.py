@@ -78,11 +78,11 @@ def _soa(shape: tuple[int, ...], components: list[jax.Array]):
     return Vec(*(Vec(*(components[r * cols + j] for r in range(rows))) for j in range(cols)))
 
 
-def _check_splittable(obj, vector_fields: tuple[str, ...]) -> None:
+def _check_splittable(obj, vector_fields: tuple[str, ...], batched: bool) -> None:
     """The kernel builds SoA parameters from each field's shape, so every field with a trailing
     axis must be one the XLA path splits too (or the mixer, the one matrix)."""
     for f in dataclasses.fields(obj):
-        if jnp.ndim(getattr(obj, f.name)) >= 2 and f.name not in vector_fields and f.name != "mixer":
+        if jnp.ndim(getattr(obj, f.name)) >= 2 + int(batched) and f.name not in vector_fields and f.name != "mixer":
             raise AssertionError(f"{type(obj).__name__}.{f.name} has a trailing axis but is not in VECTOR_FIELDS")
 
 
@@ -93,12 +93,12 @@ def _moving_state(s: DroneState) -> dict[str, jax.Array]:
     return {**moving, "vel_int": s.ctrl.vel_int, "rate_int": s.ctrl.rate_int}
 
 
-def _soa_state(values: dict) -> DroneState:
-    """A DroneState of SoA values for the substeps; the disturbances are not carried (None)."""
-    fields = {k: v for k, v in values.items() if k not in ("vel_int", "rate_int")}
+def _state_fields(moving: dict) -> dict:
+    """The inverse of ``_moving_state``: DroneState fields (crash flags as bools, the controller
+    state whole) from the moving state by name."""
+    fields = {k: v for k, v in moving.items() if k not in ("vel_int", "rate_int")}
     fields["crashed"] = fields["crashed"] > 0.5
-    ctrl = ControllerState(vel_int=values["vel_int"], rate_int=values["rate_int"])
-    return DroneState(**fields, **dict.fromkeys(_DISTURBANCES), ctrl=ctrl)
+    return {**fields, "ctrl": ControllerState(vel_int=moving["vel_int"], rate_int=moving["rate_int"])}
 
 
 def _operands(
@@ -131,9 +131,8 @@ def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: i
         n_total = worlds * drones
         with part("inputs"):
             states = jax.vmap(lambda p, s, k: advance_disturbances(p.environment, s, k, p.dt), in_axes=(in_params, 0, 0))(params, states, keys)
-        first = params if not params_batched else jax.tree_util.tree_map(lambda a: a[0], params)
-        _check_splittable(first.airframe, AirframeParams.VECTOR_FIELDS)
-        _check_splittable(first.controller, ctl.ControllerParams.VECTOR_FIELDS)
+        _check_splittable(params.airframe, AirframeParams.VECTOR_FIELDS, params_batched)
+        _check_splittable(params.controller, ctl.ControllerParams.VECTOR_FIELDS, params_batched)
 
         moving = _moving_state(states)
         operands = _operands(moving, params, states.gust, commands, params_batched)
@@ -154,12 +153,13 @@ def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: i
             controller = ctl.ControllerParams(**{f.name: v["controller", f.name] for f in dataclasses.fields(ctl.ControllerParams)})
             wind = v["tick", "wind_mean"] + v["tick", "gust"]
             q = substep_inputs(config, af, controller, v["tick", "command"], wind, v["tick", "dt"], v["tick", "air_density"])
-            s = _soa_state({name: v["state", name] for name in state_names})
+            # The disturbances are not carried through the substeps (None).
+            s = DroneState(**_state_fields({name: v["state", name] for name in state_names}), **dict.fromkeys(_DISTURBANCES))
             s = jax.lax.fori_loop(0, config.substeps, lambda _, x: substep(config, integrate, q, x), s)
             out = _moving_state(s)
             for ref, name in zip(out_refs, state_names, strict=True):
                 value = out[name]
-                base = n * operands["state", name][1].size
+                base = operands["state", name][1].offsets(world, drone, n)
                 for c, component in enumerate(value if isinstance(value, Vec) else [value]):
                     pl_triton.store(ref.at[base + c], component, mask=valid)
 
@@ -176,9 +176,7 @@ def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: i
             )(*(jnp.asarray(operands[k][0], jnp.float32).reshape(-1) for k in keys_in))
         with part("unpack"):
             new = {k: o.reshape(moving[k].shape) for k, o in zip(state_names, out, strict=True)}
-            ctrl = ControllerState(vel_int=new.pop("vel_int"), rate_int=new.pop("rate_int"))
-            new["crashed"] = new["crashed"] > 0.5
-            states = replace(states, ctrl=ctrl, **new)
+            states = replace(states, **_state_fields(new))
         with part("collisions"):
             return jax.vmap(lambda p, s: finish_tick(config, p, s), in_axes=(in_params, 0))(params, states)
 
