@@ -55,6 +55,7 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--physics", default="jax", help="comma list of the env's physics backends: jax, fused")
     ev.add_argument("--ticks", type=int, default=50)
     ev.add_argument("--repeats", type=int, default=3)
+    ev.add_argument("--trace", action="store_true", help="trace each row's kernels: time per kernel and per part of the step")
     ev.add_argument("--output", type=Path, default=Path("benchmarks"))
     ev.add_argument("--machine", default=None)
     tr = sub.add_parser("train", help="MAPPO updates end to end: agent-steps/s for registered ids")
@@ -255,9 +256,12 @@ def run_env(args: argparse.Namespace) -> dict:
     unit = "agent-steps/s (one agent, one 50 ms step: physics, sensing, comms, task, reward, observation, auto-reset)"
     for env_id, physics in itertools.product(_registered_ids(args.ids), _physics(args.physics)):
         for worlds in env_bench.world_counts(env_id, args.worlds, args.total):
-            row = env_bench.measure(env_id, worlds, args.ticks, args.repeats, physics)
+            row = env_bench.measure(env_id, worlds, args.ticks, args.repeats, physics, args.trace)
             rows.append(row)
             print(f"{env_id:14s} {physics:5s} agents={row['agents']:2d} worlds={row['worlds']:7d}  {row['agent_steps_per_s']:.3e} agent-steps/s  {row['drone_ticks_per_s']:.3e} drone-ticks/s (compile {row['compile_s']:.1f} s)", flush=True)
+            if "trace" in row:
+                per_step = "  ".join(f"{k} {v['us_per_call'] / args.ticks:.0f} us/{v['launches_per_call'] / args.ticks:.0f}" for k, v in row["trace"]["stages"].items())
+                print(f"      kernels per step: {row['trace']['kernel_us_per_call'] / args.ticks:.0f} us ({per_step})", flush=True)
             _write_rows(args, "env", unit, rows)  # after every row, so a run cut off at its limit keeps what it measured
     return _write_rows(args, "env", unit, rows)
 

@@ -22,7 +22,10 @@ def world_counts(env_id: str, worlds: list[int], total: list[int] | None) -> lis
     return [max(1, t // env.n_drones) for t in total]
 
 
-def measure(env_id: str, worlds: int, ticks: int, repeats: int, physics: str = "jax") -> dict[str, Any]:
+def measure(env_id: str, worlds: int, ticks: int, repeats: int, physics: str = "jax", trace: bool = False) -> dict[str, Any]:
+    """One row: ``ticks`` auto-reset steps of ``worlds`` worlds in one ``lax.scan``, timed whole.
+    ``trace`` adds each kernel's time and its part of the step (``env.<part>`` labels), per
+    call of ``ticks`` steps."""
     from .common import time_call
 
     env, params = make(env_id, physics=physics)
@@ -45,7 +48,7 @@ def measure(env_id: str, worlds: int, ticks: int, repeats: int, physics: str = "
     keys = iter(jax.random.split(jax.random.PRNGKey(2), repeats + 1))
     median, times = time_call(lambda: compiled(state0, next(keys)), repeats)
     final, finished = compiled(state0, jax.random.PRNGKey(3))
-    return {
+    row = {
         "env_id": env_id,
         "physics": physics,
         "agents": env.n_agents,
@@ -61,3 +64,8 @@ def measure(env_id: str, worlds: int, ticks: int, repeats: int, physics: str = "
         "finite": bool(jnp.all(jnp.isfinite(final.obs.agents_view))),
         "process_peak_memory_bytes": peak_device_memory_bytes(),
     }
+    if trace:
+        from .trace import trace_call
+
+        row["trace"] = trace_call(compiled, (state0, jax.random.PRNGKey(4)), calls=min(repeats, 3))
+    return row

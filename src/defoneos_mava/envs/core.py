@@ -693,15 +693,15 @@ class AutoReset:
         every tick and then discarded where no episode ended; here it runs only on the ticks
         where some world's episode ended, which most ticks are not."""
         nxt = self.env.step_batch(states, actions, adversary_actions)
-        over = nxt.done | nxt.truncated
+        with stage("autoreset"):  # the check, the resets where episodes ended, and the finished episodes' results
+            over = nxt.done | nxt.truncated
 
-        def with_resets(n: EnvState) -> EnvState:
-            with stage("reset"):
+            def with_resets(n: EnvState) -> EnvState:
                 fresh = jax.vmap(self.env.reset)(n.key, n.params)
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(over.reshape(over.shape + (1,) * (a.ndim - 1)), a, b), fresh, n)
+                return jax.tree_util.tree_map(lambda a, b: jnp.where(over.reshape(over.shape + (1,) * (a.ndim - 1)), a, b), fresh, n)
 
-        started = jax.lax.cond(jnp.any(over), with_resets, lambda n: n, nxt)
-        return jax.vmap(self._restarted)(nxt, over, started)
+            started = jax.lax.cond(jnp.any(over), with_resets, lambda n: n, nxt)
+            return jax.vmap(self._restarted)(nxt, over, started)
 
     @staticmethod
     def _restarted(nxt: EnvState, over: jax.Array, started: EnvState) -> EnvState:
