@@ -346,9 +346,16 @@ class SwarmEnv:
             command = jax.vmap(self.commands)(states, actions, adversary_actions)
         blue = command[:, : self.n_agents]
         with stage("shield"):
-            needed = jax.vmap(lambda s, c: self._shield_call(safety.needs_projection, s, c))(states, blue)
+            # The check alone costs as much as a task's update; where no world has the shield on
+            # its answer is all False, so it runs only when some world does.
+            needed = jax.lax.cond(
+                jnp.any(states.params.shield.enabled),
+                lambda: jax.vmap(lambda s, c: self._shield_call(safety.needs_projection, s, c))(states, blue),
+                lambda: jnp.zeros(blue.shape[:-1], bool),
+            )
             shielded = jax.lax.cond(jnp.any(needed), lambda c: jax.vmap(self.shield)(states, c), safety.unfiltered, blue)
-        keys = jax.vmap(lambda k: jax.random.split(k, 6))(states.key)
+        with stage("keys"):
+            keys = jax.vmap(lambda k: jax.random.split(k, 6))(states.key)
         command = command.at[:, : self.n_agents].set(shielded.setpoint)
         with stage("physics"):
             drones = self._physics_batch(states.sim_params, states.sim, command, keys[:, 1])
@@ -424,29 +431,8 @@ class SwarmEnv:
             terms = self.reward_program.contributions(params.reward_weights, signals, params.team_mask, TICK_S)
             terms = jnp.where(params.team_mask[:, None], terms, 0.0)
             reward = jnp.sum(terms, axis=-1)
-        blue_crashed, was_crashed = drones.crashed[: self.n_agents], state.sim.crashed[: self.n_agents]
-        new_crashes = jnp.sum((blue_crashed & ~was_crashed & params.team_mask).astype(jnp.int32))
-        hard_stop = jnp.zeros((), bool)
-        for name in getattr(self.task, "hard_stop_signals", ()):
-            hard_stop = hard_stop | jnp.any(out.signals[name] > 0)
-        flying_blue = (self._fly_mask(params) & ~state.sim.crashed)[: self.n_agents]  # the drones this tick flew
-        metrics = {
-            "return": state.metrics["return"] + jnp.sum(reward),
-            "crashes": state.metrics["crashes"] + new_crashes,
-            "hard_stops": state.metrics["hard_stops"] + hard_stop.astype(jnp.int32),
-            "outcome": self._outcome(params, out),
-            # Safety costs, apart from the reward (Safety-Gymnasium): ticks with a violation by
-            # any blue drone; drone-ticks the shield changed a setpoint, and by how much in all.
-            "violations": state.metrics["violations"] + jnp.any(signals["cost"] > 0).astype(jnp.int32),
-            "interventions": state.metrics["interventions"] + jnp.sum(shielded.intervened).astype(jnp.int32),
-            "intervention_size": state.metrics["intervention_size"] + jnp.sum(shielded.correction),
-            "shield_fallbacks": state.metrics["shield_fallbacks"] + jnp.sum(shielded.fallback).astype(jnp.int32),
-            "drone_ticks": state.metrics["drone_ticks"] + jnp.sum(flying_blue).astype(jnp.int32),
-            "reward_terms": state.metrics["reward_terms"] + jnp.sum(terms, axis=0),
-            # Each signal summed over the episode (and over the team's drones): what scenario
-            # success criteria such as ``total.capture`` read.
-            "signal_totals": {k: state.metrics["signal_totals"][k] + jnp.sum(jnp.where(params.team_mask, signals[k], 0.0) if jnp.ndim(signals[k]) else signals[k]) for k in state.metrics["signal_totals"]},
-        }
+        with stage("metrics"):
+            metrics = self._metrics(state, drones, out, signals, terms, reward, shielded)
         new = replace(
             state,
             sim=drones,
@@ -463,6 +449,33 @@ class SwarmEnv:
         )
         with stage("observe"):
             return self._observe_all(new, meas)
+
+    def _metrics(self, state: EnvState, drones: DroneState, out: TaskStep, signals: dict, terms: jax.Array, reward: jax.Array, shielded: safety.ShieldResult) -> dict:
+        """The episode's running totals after this tick (returned in ``info`` when it ends)."""
+        params = state.params
+        blue_crashed, was_crashed = drones.crashed[: self.n_agents], state.sim.crashed[: self.n_agents]
+        new_crashes = jnp.sum((blue_crashed & ~was_crashed & params.team_mask).astype(jnp.int32))
+        hard_stop = jnp.zeros((), bool)
+        for name in getattr(self.task, "hard_stop_signals", ()):
+            hard_stop = hard_stop | jnp.any(out.signals[name] > 0)
+        flying_blue = (self._fly_mask(params) & ~state.sim.crashed)[: self.n_agents]  # the drones this tick flew
+        return {
+            "return": state.metrics["return"] + jnp.sum(reward),
+            "crashes": state.metrics["crashes"] + new_crashes,
+            "hard_stops": state.metrics["hard_stops"] + hard_stop.astype(jnp.int32),
+            "outcome": self._outcome(params, out),
+            # Safety costs, apart from the reward (Safety-Gymnasium): ticks with a violation by
+            # any blue drone; drone-ticks the shield changed a setpoint, and by how much in all.
+            "violations": state.metrics["violations"] + jnp.any(signals["cost"] > 0).astype(jnp.int32),
+            "interventions": state.metrics["interventions"] + jnp.sum(shielded.intervened).astype(jnp.int32),
+            "intervention_size": state.metrics["intervention_size"] + jnp.sum(shielded.correction),
+            "shield_fallbacks": state.metrics["shield_fallbacks"] + jnp.sum(shielded.fallback).astype(jnp.int32),
+            "drone_ticks": state.metrics["drone_ticks"] + jnp.sum(flying_blue).astype(jnp.int32),
+            "reward_terms": state.metrics["reward_terms"] + jnp.sum(terms, axis=0),
+            # Each signal summed over the episode (and over the team's drones): what scenario
+            # success criteria such as ``total.capture`` read.
+            "signal_totals": {k: state.metrics["signal_totals"][k] + jnp.sum(jnp.where(params.team_mask, signals[k], 0.0) if jnp.ndim(signals[k]) else signals[k]) for k in state.metrics["signal_totals"]},
+        }
 
     # -- signals -----------------------------------------------------------------------------
 
