@@ -140,11 +140,11 @@ class ContestState:
 
 def _h_dist(a: jax.Array) -> jax.Array:
     """Horizontal length of vectors (..., 3), safe to differentiate at zero."""
-    return jnp.sqrt(jnp.sum(a[..., :2] ** 2, axis=-1) + 1e-12)
+    return jnp.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2 + 1e-12)
 
 
 def _clip_norm(v: jax.Array, limit) -> jax.Array:
-    n = jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True) + 1e-12)
+    n = jnp.sqrt(obs.slot_sum(v * v, -1) + 1e-12)[..., None]
     return v * jnp.minimum(1.0, limit / n)
 
 
@@ -446,8 +446,8 @@ def _read(view: jax.Array) -> dict:
 def _avoidance(rel: jax.Array, relv: jax.Array, on: jax.Array) -> jax.Array:
     """(K, 2) horizontal push away from drones (K, P) of the same layer that come within
     AVOID_RADIUS in the next AVOID_HORIZON seconds (their closest approach, predicted)."""
-    speed2 = jnp.sum(relv * relv, axis=-1)
-    t = jnp.clip(-jnp.sum(rel * relv, axis=-1) / jnp.maximum(speed2, 1e-6), 0.0, AVOID_HORIZON)
+    speed2 = obs.slot_sum(relv * relv, -1)
+    t = jnp.clip(-obs.slot_sum(rel * relv, -1) / jnp.maximum(speed2, 1e-6), 0.0, AVOID_HORIZON)
     closest = rel + relv * t[..., None]
     d = _h_dist(closest)
     near = on & (d < AVOID_RADIUS) & (jnp.abs(closest[..., 2]) < AVOID_LAYER)
@@ -456,16 +456,16 @@ def _avoidance(rel: jax.Array, relv: jax.Array, on: jax.Array) -> jax.Array:
     right = jnp.stack([relv[..., 1], -relv[..., 0]], -1) / jnp.maximum(_h_dist(relv), 1e-6)[..., None]
     away = jnp.where((d < 0.5)[..., None], right, away)
     push = jnp.where(near, AVOID_SPEED * (1.0 - d / AVOID_RADIUS), 0.0)
-    return jnp.sum(push[..., None] * away, axis=1)
+    return obs.slot_sum(push[..., None] * away, 1)
 
 
 def _pilot(r: dict, tp: ContestParams, target: jax.Array, has_target: jax.Array, cohesion: jax.Array, advance: jax.Array) -> jax.Array:
     """(K, 4) actions from a read view ``r``: close on the adversary slot picked by the one-hot
     ``target`` (K, 8) when ``has_target``, else fly ``advance`` (K, 2) m/s; keep the layer,
     dodge, and keep clear of drones not identified yet."""
-    pick = lambda a: jnp.sum(target[..., None] * a, axis=1)
+    pick = lambda a: obs.slot_sum(target[..., None] * a, 1)
     rel_t, relv_t = pick(r["ad_rel"]), pick(r["ad_relv"])
-    ident_t = jnp.sum(target * r["ad_id"], axis=1) > 0.5
+    ident_t = obs.slot_sum(target * r["ad_id"], 1) > 0.5
     standoff = jnp.where(ident_t, STANDOFF, tp.capture_radius + HOLDOFF_MARGIN)
     goal = rel_t[:, :2] * (1.0 - standoff / _h_dist(rel_t))[:, None]
     chase = _clip_norm((relv_t + r["vel"])[:, :2] + POSITION_GAIN * goal, ATTACK_SPEED)
@@ -474,7 +474,7 @@ def _pilot(r: dict, tp: ContestParams, target: jax.Array, has_target: jax.Array,
     d_ad = _h_dist(r["ad_rel"])
     holdoff = tp.capture_radius + HOLDOFF_MARGIN / 2
     keep_clear = r["ad_live"] & ~r["ad_id"] & (d_ad < holdoff)
-    clear = jnp.sum(jnp.where(keep_clear, POSITION_GAIN * (d_ad - holdoff) / d_ad, 0.0)[..., None] * r["ad_rel"][..., :2], axis=1)
+    clear = obs.slot_sum(jnp.where(keep_clear, POSITION_GAIN * (d_ad - holdoff) / d_ad, 0.0)[..., None] * r["ad_rel"][..., :2], 1)
     v_h = _clip_norm(v_h + clear, ATTACK_SPEED)
     near = lambda a, b: jnp.concatenate([a, b], axis=1)
     v_h = v_h + _avoidance(near(r["nb_rel"], r["ad_rel"]), near(r["nb_relv"], r["ad_relv"]), near(r["nb_on"], r["ad_on"]))
@@ -488,9 +488,14 @@ def _pilot(r: dict, tp: ContestParams, target: jax.Array, has_target: jax.Array,
 
 def _nearest(score: jax.Array) -> tuple[jax.Array, jax.Array]:
     """One-hot (K, 8) of the smallest finite score per row, and whether there is one."""
-    best = jnp.min(score, axis=1, keepdims=True)
-    first = jnp.cumsum(score == best, axis=1) == 1  # ties: the first (nearest slot)
-    return ((score == best) & first).astype(jnp.float32), jnp.isfinite(best[:, 0])
+    best = obs.slot_min(score, 1)
+    at_best = score == best[:, None]
+    seen = jnp.zeros_like(best, bool)
+    first = []
+    for j in range(score.shape[1]):  # ties: the first (nearest slot)
+        first.append(at_best[:, j] & ~seen)
+        seen = seen | at_best[:, j]
+    return jnp.stack(first, 1).astype(jnp.float32), jnp.isfinite(best)
 
 
 def coordinated_pilot(view: jax.Array, tp: ContestParams) -> jax.Array:

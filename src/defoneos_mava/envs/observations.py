@@ -131,6 +131,26 @@ def own_block(meas: Measurement, alt: jax.Array, time_left: jax.Array, crashed: 
     return jnp.concatenate(cols, axis=-1)
 
 
+def slot_sum(x: jax.Array, axis: int) -> jax.Array:
+    """``x`` summed over a short static ``axis`` (slots, neighbours, components), term by term
+    in index order. On a GPU, XLA makes a reduction over a few values a kernel of its own
+    (benchmarks/README.md); elementwise adds fuse with what surrounds them."""
+    terms = [jax.lax.index_in_dim(x, j, axis, keepdims=False) for j in range(x.shape[axis])]
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return total
+
+
+def slot_min(x: jax.Array, axis: int) -> jax.Array:
+    """``x``'s least value over a short static ``axis``, as ``slot_sum`` does its sum."""
+    terms = [jax.lax.index_in_dim(x, j, axis, keepdims=False) for j in range(x.shape[axis])]
+    least = terms[0]
+    for term in terms[1:]:
+        least = jnp.minimum(least, term)
+    return least
+
+
 def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: jax.Array, flag_b: jax.Array, k: int) -> jax.Array:
     """(N, k * 10): each drone's k nearest others, nearest first, empty slots all zero.
 
