@@ -604,9 +604,12 @@ class SwarmEnv:
         # Each drone sees its teammates as last heard over comms (its own row of the table).
         rel_pos = state.comms.pos - blue.pos[:, None, :]
         rel_vel = state.comms.vel - blue.vel[:, None, :]
-        neighbours = obs.nearest_block(
-            rel_pos, rel_vel, others, state.comms.link.astype(jnp.float32), jnp.minimum(state.comms.age, 10.0), obs.NEIGHBOURS
-        )
+        if n == 1:  # no teammates: every slot is empty, as nearest_block would find
+            neighbours = jnp.zeros((1, obs.NEIGHBOURS * obs.NEIGHBOUR_WIDTH), jnp.float32)
+        else:
+            neighbours = obs.nearest_block(
+                rel_pos, rel_vel, others, state.comms.link.astype(jnp.float32), jnp.minimum(state.comms.age, 10.0), obs.NEIGHBOURS
+            )
         mission = self.task.mission(params, state.task, drones, meas, state.comms)
         payload = self.task.payload(params, state.task, drones) if hasattr(self.task, "payload") else jnp.zeros((n, obs.PAYLOAD_WIDTH))
         parts = [own, neighbours, mission, payload]
