@@ -714,10 +714,17 @@ class AutoReset:
 
             def with_resets(n: EnvState) -> EnvState:
                 fresh = jax.vmap(self.env.reset)(n.key, n.params)
-                return jax.tree_util.tree_map(lambda a, b: jnp.where(over.reshape(over.shape + (1,) * (a.ndim - 1)), a, b), fresh, n)
+                started = jax.tree_util.tree_map(lambda a, b: jnp.where(over.reshape(over.shape + (1,) * (a.ndim - 1)), a, b), fresh, n)
+                return jax.vmap(self._restarted)(n, over, started)
 
-            started = jax.lax.cond(jnp.any(over), with_resets, lambda n: n, nxt)
-            return jax.vmap(self._restarted)(nxt, over, started)
+            def without_resets(n: EnvState) -> EnvState:
+                # No episode ended in any world: every result in ``info`` is zero (as
+                # ``episode_info`` makes it where none ended), written without reading the final
+                # observations it would have zeroed.
+                stepped = jax.vmap(self._restarted)(n, over, n)
+                return replace(stepped, info=jax.tree_util.tree_map(jnp.zeros_like, stepped.info))
+
+            return jax.lax.cond(jnp.any(over), with_resets, without_resets, nxt)
 
     @staticmethod
     def _restarted(nxt: EnvState, over: jax.Array, started: EnvState) -> EnvState:
