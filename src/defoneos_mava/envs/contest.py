@@ -361,6 +361,10 @@ class Contest:
         k_pos, k_vel = jax.random.split(key)
         rel = rel + tp.detect_noise * dist * jax.random.normal(k_pos, rel.shape)
         relv = relv + tp.detect_vel_noise * dist / tp.detect_range * jax.random.normal(k_vel, relv.shape)
+        # Materialised, as ``sense`` does its measurements: otherwise XLA draws the noise (threefry
+        # and its inverse error function) again for every value that adversary_block gathers
+        # from these (an H200 trace at eb46bd2, benchmarks/h200-eb46bd2/).
+        rel, relv = jax.lax.optimization_barrier((rel, relv))
         shape = detected.shape
         identified = jnp.broadcast_to((task.identified[them] | ~tp.require_identification)[None, :], shape)
         progress = jnp.broadcast_to(self._progress(tp, task)[them][None, :], shape)
