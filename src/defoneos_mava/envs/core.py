@@ -610,8 +610,9 @@ class SwarmEnv:
             neighbours = obs.nearest_block(
                 rel_pos, rel_vel, others, state.comms.link.astype(jnp.float32), jnp.minimum(state.comms.age, 10.0), obs.NEIGHBOURS
             )
-        mission = self.task.mission(params, state.task, drones, meas, state.comms)
-        payload = self.task.payload(params, state.task, drones) if hasattr(self.task, "payload") else jnp.zeros((n, obs.PAYLOAD_WIDTH))
+        # Every computed block materialised (obs.materialised); the constant ones stay zeros.
+        mission = obs.materialised(self.task.mission(params, state.task, drones, meas, state.comms))
+        payload = obs.materialised(self.task.payload(params, state.task, drones)) if hasattr(self.task, "payload") else jnp.zeros((n, obs.PAYLOAD_WIDTH))
         parts = [own, neighbours, mission, payload]
         if self.task.layout == "obs_v2":
             parts.append(self.task.adversaries(params, state.task, drones, meas))
@@ -635,7 +636,7 @@ class SwarmEnv:
         rel_pos = red.pos[None, :, :] - red.pos[:, None, :]
         rel_vel = red.vel[None, :, :] - red.vel[:, None, :]
         neighbours = obs.nearest_block(rel_pos, rel_vel, others, jnp.ones((m, m)), jnp.zeros((m, m)), obs.NEIGHBOURS)
-        mission = self.task.opponent_mission(params, state.task, drones, meas)
+        mission = obs.materialised(self.task.opponent_mission(params, state.task, drones, meas))
         adversaries = self.task.opponent_adversaries(params, state.task, drones, meas)
         view = jnp.concatenate([own, neighbours, mission, jnp.zeros((m, obs.PAYLOAD_WIDTH)), adversaries], axis=-1)
         return jnp.where(params.adversary_mask[:, None], view, 0.0)

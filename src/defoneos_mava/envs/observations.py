@@ -106,9 +106,11 @@ for _name, _layout in LAYOUTS.items():
 def own_block(meas: Measurement, alt: jax.Array, time_left: jax.Array, crashed: jax.Array, comms_health: jax.Array, v_full: jax.Array) -> jax.Array:
     """(N, 30): slots 0-29 from a drone's own measurements."""
     q = Vec.of(meas.quat)
-    yaw = m3.yaw_of(q) / jnp.pi
-    bz = m3.body_z(q).stack()
     n = meas.pos.shape[0]
+    # The computed columns are materialised before the concatenation (see ``materialised``).
+    yaw, bz, volts, comms_health, time_left = materialised(
+        (m3.yaw_of(q) / jnp.pi, m3.body_z(q).stack(), meas.voltage / v_full, jnp.broadcast_to(comms_health, (n,)), jnp.broadcast_to(time_left, (n,)))
+    )
     col = lambda a: jnp.broadcast_to(a, (n,)).astype(jnp.float32)[:, None]
     cols = [
         meas.pos / POS_SCALE,
@@ -119,7 +121,7 @@ def own_block(meas: Measurement, alt: jax.Array, time_left: jax.Array, crashed: 
         meas.quat,
         bz,
         col(meas.soc),
-        col(meas.voltage / v_full),
+        col(volts),
         col(meas.soc < 0.2),
         col(meas.pos_valid),
         col(comms_health),
@@ -128,7 +130,18 @@ def own_block(meas: Measurement, alt: jax.Array, time_left: jax.Array, crashed: 
         col(crashed),
         jnp.zeros((n, 2), jnp.float32),
     ]
-    return jnp.concatenate(cols, axis=-1)
+    return materialised(jnp.concatenate(cols, axis=-1))
+
+
+def materialised(blocks):
+    """``blocks`` (an array or a tuple of them) computed into memory before anything reads them.
+
+    A view is one concatenation of blocks, and XLA makes it one loop fusion on a GPU: a warp of
+    32 output values then runs the code of every block those values come from, an ``atan2``,
+    divides and norms included. ``hover-v0``'s view took 0.91 ms on an H200 that way, against
+    0.1 ms for its bytes (benchmarks/h200-eb46bd2/). Materialised blocks leave the concatenation
+    only loads to do."""
+    return jax.lax.optimization_barrier(blocks)
 
 
 def slot_sum(x: jax.Array, axis: int) -> jax.Array:
@@ -192,7 +205,7 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     )  # (N, M, 10)
     block = jnp.take_along_axis(features, pick[..., None], axis=1)  # (N, k, 10)
     ok = (jnp.arange(k) < m)[None, :, None] & (block[..., -1:] > 0.5)
-    return jnp.where(ok, block, 0.0).reshape(rel.shape[0], k * NEIGHBOUR_WIDTH)
+    return materialised(jnp.where(ok, block, 0.0).reshape(rel.shape[0], k * NEIGHBOUR_WIDTH))
 
 
 def markdown_table() -> str:
