@@ -11,6 +11,7 @@ in the table, so a policy trained here sees the same numbers from the MAVLink ad
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -148,20 +149,17 @@ def slot_sum(x: jax.Array, axis: int) -> jax.Array:
     """``x`` summed over a short static ``axis`` (slots, neighbours, components), term by term
     in index order. On a GPU, XLA makes a reduction over a few values a kernel of its own
     (benchmarks/README.md); elementwise adds fuse with what surrounds them."""
-    terms = [jax.lax.index_in_dim(x, j, axis, keepdims=False) for j in range(x.shape[axis])]
-    total = terms[0]
-    for term in terms[1:]:
-        total = total + term
-    return total
+    return _fold(jnp.add, x, axis)
 
 
 def slot_min(x: jax.Array, axis: int) -> jax.Array:
     """``x``'s least value over a short static ``axis``, as ``slot_sum`` does its sum."""
+    return _fold(jnp.minimum, x, axis)
+
+
+def _fold(combine, x: jax.Array, axis: int) -> jax.Array:
     terms = [jax.lax.index_in_dim(x, j, axis, keepdims=False) for j in range(x.shape[axis])]
-    least = terms[0]
-    for term in terms[1:]:
-        least = jnp.minimum(least, term)
-    return least
+    return functools.reduce(combine, terms)
 
 
 def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: jax.Array, flag_b: jax.Array, k: int) -> jax.Array:
