@@ -140,8 +140,8 @@ def materialised(blocks):
     A view is one concatenation of blocks, and XLA makes it one loop fusion on a GPU: a warp of
     32 output values then runs the code of every block those values come from, an ``atan2``,
     divides and norms included. ``hover-v0``'s view took 0.91 ms on an H200 that way, against
-    0.1 ms for its bytes (benchmarks/h200-eb46bd2/). Materialised blocks leave the concatenation
-    only loads to do."""
+    0.1 ms for its bytes (benchmarks/h200-eb46bd2/). Blocks materialised first leave the
+    concatenation only loads to do."""
     return jax.lax.optimization_barrier(blocks)
 
 
