@@ -140,7 +140,7 @@ class ContestState:
 
 def _h_dist(a: jax.Array) -> jax.Array:
     """Horizontal length of vectors (..., 3), safe to differentiate at zero."""
-    return jnp.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2 + 1e-12)
+    return jnp.sqrt(obs.slot_sum(a[..., :2] ** 2, -1) + 1e-12)
 
 
 def _clip_norm(v: jax.Array, limit) -> jax.Array:
@@ -364,7 +364,7 @@ class Contest:
         # Materialised, as ``sense`` does its measurements: otherwise XLA draws the noise (threefry
         # and its inverse error function) again for every value that adversary_block gathers
         # from these (an H200 trace at eb46bd2, benchmarks/h200-eb46bd2/).
-        rel, relv = jax.lax.optimization_barrier((rel, relv))
+        rel, relv = obs.materialised((rel, relv))
         shape = detected.shape
         identified = jnp.broadcast_to((task.identified[them] | ~tp.require_identification)[None, :], shape)
         progress = jnp.broadcast_to(self._progress(tp, task)[them][None, :], shape)

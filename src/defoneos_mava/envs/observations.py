@@ -196,7 +196,7 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
         pick = pick + jnp.where(rank[:, j : j + 1] == slots, j, 0)
     # Materialised too: the gather below reads each slot's index for each of its ten values,
     # and XLA would otherwise be free to rank the candidates again for every one of them.
-    pick = jax.lax.optimization_barrier(pick)
+    pick = materialised(pick)
     features = jnp.concatenate(
         [rel / POS_SCALE, relv / VEL_SCALE, (dist / POS_SCALE)[..., None], flag_a[..., None], flag_b[..., None], present[..., None].astype(jnp.float32)],
         axis=-1,
