@@ -713,19 +713,21 @@ class AutoReset:
         with stage("autoreset"):  # the check, the resets where episodes ended, and the finished episodes' results
             over = nxt.done | nxt.truncated
 
-            def with_resets(n: EnvState) -> EnvState:
+            def with_resets(carry: tuple[jax.Array, EnvState]) -> tuple[jax.Array, EnvState]:
+                _, n = carry
                 fresh = jax.vmap(self.env.reset)(n.key, n.params)
                 started = jax.tree_util.tree_map(lambda a, b: jnp.where(over.reshape(over.shape + (1,) * (a.ndim - 1)), a, b), fresh, n)
-                return jax.vmap(self._restarted)(n, over, started)
+                return jnp.bool_(False), jax.vmap(self._restarted)(n, over, started)
 
-            def without_resets(n: EnvState) -> EnvState:
-                # No episode ended in any world: every result in ``info`` is zero (as
-                # ``episode_info`` makes it where none ended), written without reading the final
-                # observations it would have zeroed.
-                stepped = jax.vmap(self._restarted)(n, over, n)
-                return replace(stepped, info=jax.tree_util.tree_map(jnp.zeros_like, stepped.info))
-
-            return jax.lax.cond(jnp.any(over), with_resets, without_resets, nxt)
+            # Where no episode ended in any world, the stepped state is the result, and every
+            # result in ``info`` is zero (as ``episode_info`` makes it where none ended). A
+            # ``while_loop`` that runs the resets at most once, rather than a ``lax.cond``, lets
+            # that case hand the stepped state's buffers through in place: a cond's branch
+            # copies each array it returns unchanged, and on a GPU those copies of the
+            # observations were a tenth of a ``hover-v0`` step.
+            info = jax.eval_shape(lambda n: jax.vmap(self._restarted)(n, over, n).info, nxt)
+            quiet = replace(nxt, info=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), info))
+            return jax.lax.while_loop(lambda carry: carry[0], with_resets, (jnp.any(over), quiet))[1]
 
     @staticmethod
     def _restarted(nxt: EnvState, over: jax.Array, started: EnvState) -> EnvState:
