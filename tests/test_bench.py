@@ -97,3 +97,19 @@ def test_the_physics_benchmark_records_the_stage_barriers(tmp_path):
     rows = json.loads((tmp_path / "physics-test.json").read_text())["rows"]
     assert [r["stage_barriers"] for r in rows] == [True, False]
     assert "| stage barriers |" in update_readme(tmp_path).read_text()
+
+
+def test_the_update_floors_count_the_networks_and_scale_with_the_worlds(tmp_path):
+    # The training rows' FLOPs come from two lowerings of the update; they must match what the
+    # networks' shapes say a forward and backward pass costs, and every count must be per world.
+    main(["train", "--floors", "--ids", "formation-v0", "--worlds", "8,16", "--rollout-len", "4", "--minibatches", "2", "--epochs", "2", "--output", str(tmp_path)])
+    small, large = json.loads((tmp_path / next(p.name for p in tmp_path.iterdir() if p.name.startswith("floors-train-"))).read_text())["rows"]
+    # Per world, but for the optimiser's steps on the parameters, which cost the same whatever
+    # the worlds: 4 % of these tiny updates.
+    assert large["flops"] == pytest.approx(2 * small["flops"], rel=0.05)
+    assert large["bytes"] == 2 * small["bytes"]
+    # formation-v0: two agents a row; actor 137-128-128-4, critic 65-256-256-1. A pass forward
+    # and back is about three forward passes (less the first layer's input gradient).
+    forward = 2 * (137 * 128 + 128 * 128 + 128 * 4) + 2 * (65 * 256 + 256 * 256 + 256 * 1)
+    assert 2 * 2 * forward < small["flops_per_training_row"] < 2 * 3 * forward * 1.1
+    assert small["flops"] == pytest.approx(4 * small["flops_per_rollout_step"] + 2 * 8 * 4 * small["flops_per_training_row"], rel=1e-6)

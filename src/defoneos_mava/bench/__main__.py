@@ -68,6 +68,7 @@ def parser() -> argparse.ArgumentParser:
     tr.add_argument("--repeats", type=int, default=3)
     tr.add_argument("--output", type=Path, default=Path("benchmarks"))
     tr.add_argument("--machine", default=None)
+    tr.add_argument("--floors", action="store_true", help="count each row's floors (FLOPs, bytes a fused update must move) from shapes, without compiling or timing it: floors-train-<machine>.json")
     bl = sub.add_parser("baseline", help="another simulator (vmas, crazyflow) beside our jax backend at matched worlds x drones, as ratios")
     bl.add_argument("--sims", default="vmas,crazyflow", help="comma list of vmas, crazyflow")
     bl.add_argument("--airframe", default="strix")
@@ -269,6 +270,8 @@ def run_env(args: argparse.Namespace) -> dict:
 def run_train(args: argparse.Namespace) -> dict:
     from . import train as train_bench
 
+    if args.floors:
+        return run_train_floors(args)
     unit = "agent-steps/s of MAPPO training (rollout with the policy, GAE, the epochs of minibatch updates)"
     rows = []
     for env_id, physics in itertools.product(_registered_ids(args.ids), _physics(args.physics)):
@@ -282,6 +285,23 @@ def run_train(args: argparse.Namespace) -> dict:
             )
             _write_rows(args, "train", unit, rows)  # after every row, as above
     return _write_rows(args, "train", unit, rows)
+
+
+def run_train_floors(args: argparse.Namespace) -> dict:
+    from . import train as train_bench
+
+    unit = "FLOPs (XLA's count before optimisation) and bytes a fully fused update must move, per MAPPO update"
+    rows = []
+    for env_id, physics in itertools.product(_registered_ids(args.ids), _physics(args.physics)):
+        for worlds, rollout_len, minibatches in itertools.product(args.worlds, args.rollout_len, args.minibatches):
+            row = train_bench.floors(env_id, worlds, rollout_len, minibatches, args.epochs, physics)
+            rows.append(row)
+            print(
+                f"{env_id:14s} worlds={worlds:6d} T={rollout_len:3d} epochs={args.epochs} minibatches={minibatches:3d}  "
+                f"{row['flops']:.3e} FLOPs  {row['bytes'] / 1e9:.3f} GB an update ({row['flops'] / row['agent_steps']:.3e} FLOPs an agent-step)",
+                flush=True,
+            )
+    return _write_rows(args, "floors-train", unit, rows)
 
 
 def run_profile(args: argparse.Namespace) -> dict:

@@ -52,3 +52,60 @@ def measure(env_id: str, worlds: int, rollout_len: int, minibatches: int, repeat
         "finite": bool(metrics["finite"]),
         "process_peak_memory_bytes": peak_device_memory_bytes(),
     }
+
+
+def floors(env_id: str, worlds: int, rollout_len: int, minibatches: int, epochs: int = 4, physics: str = "jax") -> dict[str, Any]:
+    """The two floors of one MAPPO update (METHOD.md), from shapes alone: nothing is compiled or run.
+
+    FLOPs are XLA's count of the update's HLO before optimisation. That count takes each loop
+    body once, so the update is lowered twice, with ``minibatches`` and twice as many. A
+    minibatch step's work is proportional to its rows, so the two counts give one minibatch
+    row's FLOPs and the rest (one rollout step with its policy and value passes, and GAE's
+    body, counted once). One update is then ``rollout_len`` rollout steps and ``epochs`` passes
+    over every row. A minibatch step's work that is the same whatever its rows (the optimiser's
+    step on the parameters, about 2e6 FLOPs) lands in the rollout step's share, so it is counted
+    ``rollout_len`` times rather than ``epochs * minibatches`` (the same at the defaults, 64 and
+    4 x 16); beside an update of thousands of worlds it is a millionth.
+
+    The byte floor is what a fully fused update cannot avoid moving: every rollout step reads
+    and writes the env state of every world; the trajectory's training rows are written once
+    and read once an epoch.
+    """
+    env, params = make(env_id, physics=physics)
+
+    def lowered_flops(m: int) -> float:
+        config = PPOConfig(num_worlds=worlds, rollout_len=rollout_len, updates_per_chunk=1, epochs=epochs, minibatches=m)
+        learner = make_learner(config, env, params)
+        state = jax.eval_shape(learner.init, jax.random.PRNGKey(0))
+        return float(learner.update_chunk.lower(state).cost_analysis()["flops"]), state
+
+    rows = worlds * rollout_len  # world-steps: a training row holds every agent of one world at one step
+    once_m, state = lowered_flops(minibatches)
+    once_2m, _ = lowered_flops(2 * minibatches)
+    per_row = (once_m - once_2m) / (rows / minibatches - rows / (2 * minibatches))
+    per_rollout_step = once_m - per_row * rows / minibatches
+    flops = rollout_len * per_rollout_step + epochs * rows * per_row
+
+    nbytes = lambda tree: sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))
+    env_state = nbytes(state.env)
+    obs = state.env.obs
+    a = env.n_agents
+    # One training row: each agent's view, mask, pre-squash action (4), log-prob, advantage and
+    # value target, the world's global state, and the pilot's action where kickstarting.
+    row_bytes = (obs.agents_view.size + obs.global_state.size) // worlds * 4 + a * (1 + 4 * (4 + 3))
+    trajectory = rows * row_bytes
+    moved = rollout_len * 2 * env_state + trajectory * (1 + epochs)
+    return {
+        "env_id": env_id,
+        "worlds": worlds,
+        "rollout_len": rollout_len,
+        "epochs": epochs,
+        "minibatches": minibatches,
+        "agent_steps": rows * a,
+        "flops": flops,
+        "flops_per_rollout_step": per_rollout_step,
+        "flops_per_training_row": per_row,
+        "bytes": moved,
+        "env_state_bytes": env_state,
+        "trajectory_bytes": trajectory,
+    }
