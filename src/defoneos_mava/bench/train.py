@@ -63,7 +63,7 @@ def floors(env_id: str, worlds: int, rollout_len: int, minibatches: int, epochs:
     row's FLOPs and the rest (one rollout step with its policy and value passes, and GAE's
     body, counted once). One update is then ``rollout_len`` rollout steps and ``epochs`` passes
     over every row. A minibatch step's work that is the same whatever its rows (the optimiser's
-    step on the parameters, about 2e6 FLOPs) lands in the rollout step's share, so it is counted
+    step on the parameters, about 2e6 FLOPs for ``formation-v0``'s networks) lands in the rollout step's share, so it is counted
     ``rollout_len`` times rather than ``epochs * minibatches`` (the same at the defaults, 64 and
     4 x 16); beside an update of thousands of worlds it is a millionth.
 
@@ -73,7 +73,7 @@ def floors(env_id: str, worlds: int, rollout_len: int, minibatches: int, epochs:
     """
     env, params = make(env_id, physics=physics)
 
-    def lowered_flops(m: int) -> float:
+    def lowered_flops(m: int) -> tuple[float, Any]:  # the count, and the learner state's shapes
         config = PPOConfig(num_worlds=worlds, rollout_len=rollout_len, updates_per_chunk=1, epochs=epochs, minibatches=m)
         learner = make_learner(config, env, params)
         state = jax.eval_shape(learner.init, jax.random.PRNGKey(0))
@@ -91,7 +91,8 @@ def floors(env_id: str, worlds: int, rollout_len: int, minibatches: int, epochs:
     obs = state.env.obs
     a = env.n_agents
     # One training row: each agent's view, mask, pre-squash action (4), log-prob, advantage and
-    # value target, the world's global state, and the pilot's action where kickstarting.
+    # value target, and the world's global state (a kickstarted stage's pilot actions, 4 floats
+    # an agent more, are not counted: the benchmark's learner does not kickstart).
     row_bytes = (obs.agents_view.size + obs.global_state.size) // worlds * 4 + a * (1 + 4 * (4 + 3))
     trajectory = rows * row_bytes
     moved = rollout_len * 2 * env_state + trajectory * (1 + epochs)
