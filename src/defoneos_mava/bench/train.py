@@ -63,9 +63,10 @@ def floors(env_id: str, worlds: int, rollout_len: int, minibatches: int, epochs:
     row's FLOPs and the rest (one rollout step with its policy and value passes, and GAE's
     body, counted once). One update is then ``rollout_len`` rollout steps and ``epochs`` passes
     over every row. A minibatch step's work that is the same whatever its rows (the optimiser's
-    step on the parameters, about 2e6 FLOPs for ``formation-v0``'s networks) lands in the rollout step's share, so it is counted
-    ``rollout_len`` times rather than ``epochs * minibatches`` (the same at the defaults, 64 and
-    4 x 16); beside an update of thousands of worlds it is a millionth.
+    step on the parameters, about 2e6 FLOPs for ``formation-v0``'s networks) lands in the
+    rollout step's share, so it is counted ``rollout_len`` times rather than ``epochs *
+    minibatches`` (the same at the defaults, 64 and 4 x 16); beside an update of thousands of
+    worlds it is a millionth.
 
     The byte floor is what a fully fused update cannot avoid moving: every rollout step reads
     and writes the env state of every world; the trajectory's training rows are written once

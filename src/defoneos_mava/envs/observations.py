@@ -181,7 +181,7 @@ def nearest_block(rel: jax.Array, relv: jax.Array, present: jax.Array, flag_a: j
     # Materialised once, so that the m comparisons below read each candidate's key rather than
     # leave XLA free to recompute its distance and presence in each (measured no faster on an
     # H200 at 8d8c3cb; it keeps the work from depending on XLA's fusion choices).
-    key = jax.lax.optimization_barrier(jnp.where(present, dist, jnp.inf))  # ascending; absent candidates after every present one
+    key = materialised(jnp.where(present, dist, jnp.inf))  # ascending; absent candidates after every present one
     index = jnp.arange(m)
     # The ranks and each slot's pick as sums over the candidates written out one by one: m
     # elementwise terms that fuse into one kernel, where a reduction over a 16-wide minor axis
