@@ -15,6 +15,13 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # (filelock) around every read and write, so no worker sees another's half-written entry.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".pytest_cache" / "jax"))
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 * 2**30))
+# Compiling is most of this suite's time, and LLVM's optimiser is most of a CPU compile: at -O1
+# instead of XLA's default -O2 the same HLO programs compile in about 60 % of the time (an env
+# step 13.9 s against 8.4 s here) and run 0-25 % slower. The tests check the programs' semantics
+# and determinism under one setting; float results differ from -O2's in the last bits (XLA's math
+# routines are vectorised differently). Training, benchmarks and replays outside the tests keep
+# XLA's defaults; `XLA_FLAGS= scripts/test` runs the suite with them too (README, "scripts/test").
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=1")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

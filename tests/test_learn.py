@@ -121,7 +121,7 @@ def test_evaluation_episodes_are_bit_identical_for_the_same_seed():
 
 SHARD_SCRIPT = r"""
 import os
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
 import jax, jax.numpy as jnp, numpy as np
 from defoneos_mava.envs.registry import make
 from defoneos_mava.learn.mappo import PPOConfig, make_learner
@@ -142,8 +142,7 @@ assert abs(float(m1["loss"]) - float(m4["loss"])) < 1e-4
 
 
 def test_four_host_devices_match_one_device():
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}  # the suite's XLA_FLAGS (conftest) go with it
     out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "maxdiff" in out.stdout
@@ -154,11 +153,19 @@ def test_ippo_critic_sees_only_the_agents_own_observation():
     ippo = make_learner(TINY.model_copy(update={"algorithm": "ippo"}), env, params)
     assert ippo.critic_input_size == nets.ID_FEATURES + env.obs_size
     assert make_learner(TINY, env, params).critic_input_size == nets.ID_FEATURES + env.global_size
+    # Its update traces and lowers with those shapes (compiling and running it is the slow test's).
+    ippo.update_chunk.lower(jax.eval_shape(ippo.init, jax.random.PRNGKey(0)))
+
+
+@pytest.mark.slow  # one compile of an update; the default run lowers it
+def test_ippo_trains_a_finite_chunk():
+    env, params = make("formation-v0")
+    ippo = make_learner(TINY.model_copy(update={"algorithm": "ippo"}), env, params)
     state, metrics = ippo.update_chunk(ippo.init(jax.random.PRNGKey(0)))
     assert bool(metrics["finite"])
 
 
-def test_selfplay_chunk_counts_each_opponents_games_and_the_scripted_slot_is_the_scripted_team():
+def test_selfplay_chunk_counts_each_opponents_games_and_a_snapshot_slot_flies_red():
     from defoneos_mava.learn.selfplay import SCRIPTED, SnapshotPool
     from defoneos_mava.struct import replace
 
@@ -188,8 +195,6 @@ def test_selfplay_chunk_counts_each_opponents_games_and_the_scripted_slot_is_the
     same = lambda a, b: all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
     trained = lambda lrn, red: lrn.update_chunk(replace(state, opponents=stack(red)))[0].actor
     assert not same(trained(learner, pool.snapshots[0]), trained(learner, wild))  # group 0 flies the snapshot
-    all_scripted = learner_with(2)
-    assert same(trained(all_scripted, pool.snapshots[0]), trained(all_scripted, wild))  # no group flies it
 
     before = pool.ratings["learner"]
     pool.score(slots[:1], np.array([[4, 0, 0]]))  # the learner won everything against "later"
@@ -199,6 +204,25 @@ def test_selfplay_chunk_counts_each_opponents_games_and_the_scripted_slot_is_the
     assert pool.ratings["learner"] < winner and pool.record["scripted"] == [0, 0, 3] and pool.ratings["scripted"] > 1000.0
     with pytest.raises(pydantic.ValidationError, match="scripted_opponents"):
         PPOConfig.model_validate({**TINY.model_dump(), "opponent_pool": 2, "scripted_opponents": 3})
+
+
+@pytest.mark.slow  # a second learner's compile; the default run counts the scripted slot's games
+def test_with_every_slot_scripted_no_snapshot_flies_red():
+    from defoneos_mava.learn.selfplay import SnapshotPool
+    from defoneos_mava.struct import replace
+
+    env, params = make("selfplay-v0")
+    params = replace(params, episode_ticks=jnp.int32(30))
+    config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "scripted_opponents": 2, "rollout_len": 32, "updates_per_chunk": 1})
+    learner = make_learner(config, env, params)
+    state = learner.init(jax.random.PRNGKey(0))
+    pool = SnapshotPool.empty()
+    pool.add(state.actor, "start")
+    wild = jax.tree_util.tree_map(lambda a: a, pool.snapshots[0])
+    wild["layers"][-1]["b"] = jnp.full_like(wild["layers"][-1]["b"], 3.0)
+    stack = lambda actor: jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), actor)
+    trained = lambda red: jax.tree_util.tree_leaves(learner.update_chunk(replace(state, opponents=stack(red)))[0].actor)
+    assert all(bool(jnp.array_equal(x, y)) for x, y in zip(trained(pool.snapshots[0]), trained(wild)))
 
 
 def test_kickstarting_pulls_the_policy_towards_the_scripted_pilot_and_then_lets_go():

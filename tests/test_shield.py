@@ -191,6 +191,8 @@ def _hover_case(policy):
     return env, env.default_params(episode_ticks=120, airspace=airspace(), task=tp), policy
 
 
+
+
 def _intercept_case(policy, ticks):
     env = SwarmEnv(Intercept(2, 1, n_zones=1), 2, n_adversaries=1)
     params = env.default_params(episode_ticks=ticks)
@@ -224,12 +226,26 @@ MAIN_COST = {
 }
 
 
+# Cases that share an env and differ only in the adversary and in parameter values fly one
+# program: it takes the adversary's index as an argument (lax.switch), so each group compiles once.
+GROUPS = (("nearest_friendly", "fence", "ceiling", "ground", "no_fly"), ("civilian_zone", "capture_in_civilian_zone"), ("capture_unidentified",))
+
+
 @functools.lru_cache(maxsize=None)
+def _group_batch(group: tuple[str, ...]):
+    built = [CASES[name]() for name in group]
+    env = built[0][0]
+    adversaries = [policy for _, _, policy in built]
+    ticks = max(int(params.episode_ticks) for _, params, _ in built)  # each case's own episode_ticks still ends its episodes
+    policy = lambda which: lambda s, k: jax.lax.switch(which, adversaries, s, k)
+    return env, jax.jit(lambda params, keys, which: jax.vmap(lambda k: run_episode(env, params, policy(which), k, ticks))(keys))
+
+
 def _runner(name: str):
-    env, params, policy = CASES[name]()
-    ticks = int(params.episode_ticks)
-    batch = jax.jit(lambda params, keys: jax.vmap(lambda k: run_episode(env, params, policy, k, ticks))(keys))
-    return env, params, batch
+    group = next(g for g in GROUPS if name in g)
+    env, batch = _group_batch(group)
+    which = jnp.int32(group.index(name))
+    return env, CASES[name]()[1], lambda params, keys: batch(params, keys, which)
 
 
 def adversarial_results(name: str, episodes: int, shield_on: bool, seed: int = 0, chunk: int = 50) -> dict:

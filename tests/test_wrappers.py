@@ -29,7 +29,12 @@ def test_gymnasium_vector_face_steps_and_autoresets():
     assert reward.shape == (4,)
 
 
-@pytest.mark.parametrize("env_id", sorted(REGISTRY))
+# The face is one class over every id; the default run checks a one-team id and a two-team one
+# (red slots, masked views), and the rest run with -m slow (each id is one compile of its step).
+PETTINGZOO_DEFAULT = {"formation-v0", "bvr-v0"}
+
+
+@pytest.mark.parametrize("env_id", [i if i in PETTINGZOO_DEFAULT else pytest.param(i, marks=pytest.mark.slow) for i in sorted(REGISTRY)])
 def test_pettingzoo_parallel_api_test_passes(env_id):
     parallel_api_test(SwarmParallelEnv(env_id), num_cycles=200)
 

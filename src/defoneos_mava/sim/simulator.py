@@ -280,7 +280,9 @@ def substep(config: SimConfig, integrate: Integrate, q: SubstepInputs, s: DroneS
     """One physics substep on the SoA state: controller, forces, integration, ground, battery, motors."""
     af = q.airframe
     target, s = rotor_targets(config, q, s)
-    fr = dyn.forces(af, q.air_density, s, q.wind)
+    # The forces feed the integrator, the torques and the battery; without a barrier XLA's CPU
+    # fusion computes them again in each (29 % of a tick's counted FLOPs, about 1.1x on this CPU).
+    fr = _stage_barrier(config)(dyn.forces(af, q.air_density, s, q.wind))
     s = integrate(q, s, fr)
     s = dyn.ground_contact(af, s)
     soc, voltage = dyn.battery_step(af, s.soc, dyn.electrical_power(af, fr.rotor_thrust, q.inv_disc_speed), q.h)
