@@ -191,8 +191,6 @@ def _hover_case(policy):
     return env, env.default_params(episode_ticks=120, airspace=airspace(), task=tp), policy
 
 
-
-
 def _intercept_case(policy, ticks):
     env = SwarmEnv(Intercept(2, 1, n_zones=1), 2, n_adversaries=1)
     params = env.default_params(episode_ticks=ticks)
