@@ -3,17 +3,18 @@
 #   1. the elementwise operations one substep asks of each drone, counted in its jaxpr (no fusion,
 #      nothing duplicated: the unique work);
 #   2. XLA's fastest elementwise rate on this machine: eight independent multiply-add chains over
-#      whole arrays, each chain one fused kernel, so nothing is duplicated or read back from memory.
+#      whole arrays, each chain one fused kernel: nothing duplicated, 32 operations for every
+#      element read and written.
 # Their ratio bounds drone-ticks/s from above for code that did only the unique work, every
 # operation as cheap as a multiply-add (divides, square roots and transcendentals cost more).
-# Usage: .venv/bin/python scripts/diag_xla_cpu_ceiling.py [DRONES_IN_FLIGHT ...]
+# Usage: .venv/bin/python scripts/diag_xla_cpu_ceiling.py [ARRAY_ELEMENTS ...] (65536 262144 by default)
 import collections
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 
+from defoneos_mava.bench.common import time_call
 from defoneos_mava.sim import simulator as sim
 
 FREE = {"jit", "pjit", "convert_element_type", "broadcast_in_dim", "reshape", "squeeze", "optimization_barrier", "copy", "copy_p"}
@@ -54,13 +55,8 @@ def fused_rate(n: int, rounds: int = 16, loops: int = 20) -> float:
         return jax.lax.fori_loop(0, loops, body, xs)
 
     compiled = jax.jit(run).lower(xs, bs).compile()
-    jax.block_until_ready(compiled(xs, bs))
-    times = []
-    for _ in range(7):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(xs, bs))
-        times.append(time.perf_counter() - t0)
-    return loops * rounds * 8 * 2 * n / sorted(times)[3]  # multiplies and adds per second
+    median, _ = time_call(lambda: compiled(xs, bs), 7)
+    return loops * rounds * 8 * 2 * n / median  # multiplies and adds per second
 
 
 if __name__ == "__main__":

@@ -236,14 +236,15 @@ def _group_batch(group: tuple[str, ...]):
     adversaries = [policy for _, _, policy in built]
     ticks = max(int(params.episode_ticks) for _, params, _ in built)  # each case's own episode_ticks still ends its episodes
     policy = lambda which: lambda s, k: jax.lax.switch(which, adversaries, s, k)
-    return env, jax.jit(lambda params, keys, which: jax.vmap(lambda k: run_episode(env, params, policy(which), k, ticks))(keys))
+    batch = jax.jit(lambda params, keys, which: jax.vmap(lambda k: run_episode(env, params, policy(which), k, ticks))(keys))
+    return env, batch, [params for _, params, _ in built]
 
 
 def _runner(name: str):
     group = next(g for g in GROUPS if name in g)
-    env, batch = _group_batch(group)
-    which = jnp.int32(group.index(name))
-    return env, CASES[name]()[1], lambda params, keys: batch(params, keys, which)
+    env, batch, params = _group_batch(group)
+    which = group.index(name)
+    return env, params[which], lambda params, keys: batch(params, keys, jnp.int32(which))
 
 
 def adversarial_results(name: str, episodes: int, shield_on: bool, seed: int = 0, chunk: int = 50) -> dict:
