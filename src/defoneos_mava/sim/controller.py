@@ -14,6 +14,7 @@ axis, so PX4's normalised rate gains carry their meaning from airframe to airfra
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import ClassVar
 
 import jax
@@ -21,6 +22,7 @@ import jax.numpy as jnp
 
 from ..struct import pytree_dataclass
 from . import math3d as m3
+from . import trig
 from .math3d import Vec, where, zip_map
 
 G = 9.80665  # PX4 CONSTANTS_ONE_G
@@ -212,9 +214,11 @@ def thrust_to_attitude(thr_sp: Vec, cos_yaw: jax.Array, sin_yaw: jax.Array) -> V
     return m3.quat_from_dcm_columns(bx, by, bz)
 
 
-def attitude_control(cp: ControllerParams, q: Vec, q_sp: Vec, yawspeed_ff: jax.Array) -> Vec:
+def attitude_control(cp: ControllerParams, q: Vec, q_sp: Vec, yawspeed_ff: jax.Array, materialise: Callable = lambda v: v) -> Vec:
     """PX4 AttitudeControl::update: body-rate setpoint from the attitude error, tilt first and
-    yaw weighted by MC_YAW_WEIGHT."""
+    yaw weighted by MC_YAW_WEIGHT. ``materialise`` (the simulator's stage barrier on the CPU)
+    keeps XLA from computing the yaw part, and the setpoint built from it, again in each of the
+    components that read them."""
     qd_red = m3.quat_between(m3.body_z(q), m3.body_z(q_sp))
     degenerate = (jnp.abs(qd_red[1]) > 1 - 1e-5) | (jnp.abs(qd_red[2]) > 1 - 1e-5)
     qd_red = where(degenerate, q_sp, m3.quat_mul(qd_red, q))
@@ -222,10 +226,11 @@ def attitude_control(cp: ControllerParams, q: Vec, q_sp: Vec, yawspeed_ff: jax.A
     # PX4 writes cos(k acos w) and sin(k asin z); with w >= 0 both angles are the half angle
     # atan2(z, w) (acos drops its sign, which cos ignores), and one atan2 costs half the two.
     q_mix = m3.quat_canonical(m3.quat_mul(m3.quat_conj(qd_red), q_sp))
-    half = jnp.arctan2(q_mix[3], q_mix[0])
+    half = trig.atan2(q_mix[3], q_mix[0])
     zero = jnp.zeros_like(half)
-    yaw_part = Vec(jnp.cos(cp.yaw_weight * half), zero, zero, jnp.sin(cp.yaw_weight * half))
-    qd = m3.quat_mul(qd_red, yaw_part)
+    sin_part, cos_part = trig.sincos(cp.yaw_weight * half)
+    yaw_part = materialise(Vec(cos_part, zero, zero, sin_part))
+    qd = materialise(m3.quat_mul(qd_red, yaw_part))
     qe = m3.quat_canonical(m3.quat_mul(m3.quat_conj(q), qd))
     rate_sp = 2.0 * m3.quat_imag(qe) * cp.att_p
     # Yaw-rate feed-forward, expressed in the body frame.

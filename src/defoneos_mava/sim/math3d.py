@@ -17,6 +17,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from . import trig
+
 
 @jax.tree_util.register_pytree_node_class
 class Vec:
@@ -241,8 +243,9 @@ def quat_from_rotation_vector(r: Vec) -> Vec:
     angle = r.norm()
     small = angle < 1e-4
     safe = jnp.where(small, 1.0, angle)
-    k = jnp.where(small, 0.5 - angle * angle / 48.0, jnp.sin(0.5 * angle) / safe)
-    return Vec(jnp.cos(0.5 * angle), r.x * k, r.y * k, r.z * k)
+    sin_half, cos_half = trig.sincos(0.5 * angle)
+    k = jnp.where(small, 0.5 - angle * angle / 48.0, sin_half / safe)
+    return Vec(cos_half, r.x * k, r.y * k, r.z * k)
 
 
 def quat_between(src: Vec, dst: Vec) -> Vec:

@@ -214,7 +214,7 @@ def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[V
         cos_yaw, sin_yaw = m3.heading(s.quat)
         q_sp = ctl.thrust_to_attitude(thr_sp, cos_yaw, sin_yaw)
         collective = thr_sp.norm()
-        rate_sp = materialise(ctl.attitude_control(cp, s.quat, q_sp, command[3]))
+        rate_sp = materialise(ctl.attitude_control(cp, s.quat, q_sp, command[3], materialise))
     else:
         collective = command[0]
         rate_sp = m3.clip(Vec(command[1], command[2], command[3]), -cp.rate_max, cp.rate_max)
