@@ -45,6 +45,7 @@ def parser() -> argparse.ArgumentParser:
         default="auto",
         help="barriers between the controller's stages (SimConfig.stage_barriers; jax and mjx); auto: on for the CPU only",
     )
+    ph.add_argument("--devices", type=_ints, default=[1], help="comma list: devices the worlds are split over (jax backend; on the CPU, forced host devices: 2 uses both cores of a 2-core machine)")
     ph.add_argument("--repeats", type=int, default=5)
     ph.add_argument("--output", type=Path, default=Path("benchmarks"))
     ph.add_argument("--machine", default=None, help="name in the output file (default: detected)")
@@ -103,6 +104,8 @@ def run_physics(args: argparse.Namespace) -> dict:
             raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax, fused and/or mjx")
     choice = {"off": [False], "on": [True], "both": [True, False], "auto": [None]}
     unrolls, barriers = choice[args.unroll], choice[args.stage_barriers]
+    if max(args.devices) > 1:
+        _host_devices(max(args.devices))
     rows = []
     for total in args.total:
         for drones in args.drones:
@@ -111,15 +114,17 @@ def run_physics(args: argparse.Namespace) -> dict:
                 if backend == "mjx" and drones * worlds > args.mjx_max_total:
                     continue
                 if backend == "jax":
-                    variants = [(u, 128, sb, None) for u in unrolls for sb in barriers]
+                    variants = [(u, 128, sb, None, d) for d in args.devices for u in unrolls for sb in barriers]
                 elif backend == "fused":
-                    variants = [(False, b, True, w) for b in args.blocks for w in args.warps]
+                    variants = [(False, b, True, w, 1) for b in args.blocks for w in args.warps]
                 else:
-                    variants = [(False, 128, sb, None) for sb in barriers]
-                for unroll, block, stage_barriers, warps in variants:
+                    variants = [(False, 128, sb, None, 1) for sb in barriers]
+                for unroll, block, stage_barriers, warps, devices in variants:
                     try:
-                        spec = physics.Row(backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, block, stage_barriers, warps)
+                        spec = physics.Row(backend, args.airframe, drones, worlds, args.ticks, args.substeps, unroll, block, stage_barriers, warps, devices)
                         row = physics.measure(spec, args.repeats, args.trace)
+                    except UserError:
+                        raise
                     except Exception as err:  # a backend that fails to compile here is reported, not fatal
                         print(f"{backend} drones/world={drones} worlds={worlds}: FAILED {type(err).__name__}: {str(err)[:2000]}", flush=True)
                         continue
@@ -127,7 +132,7 @@ def run_physics(args: argparse.Namespace) -> dict:
                     _write_physics(args, rows)  # after every row, so a run cut off at its limit keeps what it measured
                     print(
                         f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend == 'fused' else str(row['stage_barriers']):5s} "
-                        f"block={block if backend == 'fused' else '-':>4} warps={warps or '-'} drones/world={drones:3d} worlds={worlds:8d} "
+                        f"block={block if backend == 'fused' else '-':>4} warps={warps or '-'} devices={devices} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
                         flush=True,
@@ -143,11 +148,21 @@ def run_physics(args: argparse.Namespace) -> dict:
     return result
 
 
+def _host_devices(n: int) -> None:
+    """Give the CPU backend ``n`` devices; it must not have started yet (nothing has run)."""
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError as err:
+        raise UserError(f"cannot give the CPU {n} devices: {err}", field="--devices", fix="run the benchmark in a fresh process") from None
+
+
 def over_mjx(rows: list[dict]) -> list[dict]:
     """Each jax or fused row's throughput over MJX's at the same worlds x drones, from the same run."""
     ratios = []
     for j in rows:
-        if j["backend"] not in ("jax", "fused") or j["unroll"]:
+        if j["backend"] not in ("jax", "fused") or j["unroll"] or j.get("devices", 1) != 1:  # like with like: one device
             continue
         same_size = [r for r in rows if r["backend"] == "mjx" and (r["drones_per_world"], r["worlds"]) == (j["drones_per_world"], j["worlds"])]
         # jax against the MJX build with the same stage barriers; fused (which has none) against the first

@@ -13,8 +13,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..distributed import peak_device_memory_bytes
+from ..errors import UserError
 from ..sim import simulator as sim
 
 
@@ -32,6 +34,7 @@ class Row:
     block: int = 128  # fused: drones per kernel program
     stage_barriers: bool | None = None  # jax and mjx (SimConfig.stage_barriers)
     warps: int | None = None  # fused: warps per kernel program
+    devices: int = 1  # devices the worlds are split over (on the CPU, forced host devices)
 
     def config(self) -> sim.SimConfig:
         return sim.SimConfig(
@@ -57,14 +60,42 @@ def build_run(row: Row):
     cmd = jax.random.uniform(key, (worlds, drones, 4), minval=-1.0, maxval=1.0) * jnp.array([3.0, 3.0, 1.0, 0.5])
     step = sim.make_batched_step(config, row.airframe)
 
-    @jax.jit
-    def run(state, key):
+    def ticks(state, cmd, key):
+        n = cmd.shape[0]
+
         def body(s, k):
-            return step(params, s, cmd, jax.random.split(k, worlds)), None
+            return step(params, s, cmd, jax.random.split(k, n)), None
 
         return jax.lax.scan(body, state, jax.random.split(key, row.ticks))[0]
 
-    return run, state0
+    if row.devices == 1:
+        return jax.jit(lambda state, key: ticks(state, cmd, key)), state0
+    return _split_over_devices(row, ticks, state0, cmd)
+
+
+def _split_over_devices(row: Row, ticks, state0, cmd):
+    """``ticks`` with the worlds split evenly over ``row.devices`` devices, each running its share
+    as its own program (``shard_map``) with its own random stream (the key folded with the
+    device's index). On the CPU this is how both cores get used: XLA's threads within one
+    program gained 1.07x over one core here (benchmarks/README.md)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.devices()
+    if row.worlds % row.devices or len(devices) < row.devices:
+        raise UserError(
+            f"{row.worlds} worlds over {row.devices} devices ({len(devices)} present)",
+            field="--devices",
+            fix="use a device count that divides the worlds and that this machine has",
+        )
+    mesh = Mesh(np.array(devices[: row.devices]), ("worlds",))
+    split = PartitionSpec("worlds")
+
+    def local(state, cmd, key):
+        return ticks(state, cmd, jax.random.fold_in(key, jax.lax.axis_index("worlds")))
+
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(split, split, PartitionSpec()), out_specs=split)
+    state0, cmd = jax.device_put((state0, cmd), NamedSharding(mesh, split))
+    return jax.jit(lambda state, key: sharded(state, cmd, key)), state0
 
 
 def measure(row: Row, repeats: int, trace: bool = False) -> dict[str, Any]:
@@ -92,6 +123,7 @@ def measure(row: Row, repeats: int, trace: bool = False) -> dict[str, Any]:
         "ticks": row.ticks,
         "substeps": row.substeps,
         "unroll": row.unroll,
+        "devices": row.devices,
         "stage_barriers": None if fused else sim.stage_barriers_on(row.config()),
         "fused_block": row.block if fused else None,
         "fused_warps": (row.warps or 4) if fused else None,  # 4: Pallas' default

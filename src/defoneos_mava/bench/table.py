@@ -29,14 +29,14 @@ def _barriers(row: dict) -> str:
 def physics_table(result: dict, title: str | None = None) -> str:
     first = result["rows"][0]
     lines = _heading(result, title or result["machine"], f"airframe `{first['airframe']}`; {first['substeps']} substeps per 50 ms tick.") + [
-        "| backend | block | warps | unrolled | stage barriers | drones/world | worlds | drones in flight | drone-ticks/s | peak device memory | compile s |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| backend | devices | block | warps | unrolled | stage barriers | drones/world | worlds | drones in flight | drone-ticks/s | peak device memory | compile s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in result["rows"]:
         # rows measured before the warps option ran Pallas' default of 4
         warps = (r.get("fused_warps") or 4) if r["backend"] == "fused" else ""
         lines.append(
-            f"| {r['backend']} | {r.get('fused_block') or ''} | {warps} | {'yes' if r['unroll'] else 'no'} | {_barriers(r)} | {r['drones_per_world']} | "
+            f"| {r['backend']} | {r.get('devices', 1)} | {r.get('fused_block') or ''} | {warps} | {'yes' if r['unroll'] else 'no'} | {_barriers(r)} | {r['drones_per_world']} | "
             f"{r['worlds']:,} | {r['drones_in_flight']:,} | {r['drone_ticks_per_s']:.3g} | {_memory(r)} | {r['compile_s']:.1f} |"
         )
     ratios = result.get("over_mjx") or [{"backend": "jax", **q, "over_mjx": q["jax_over_mjx"]} for q in result.get("jax_over_mjx", [])]
