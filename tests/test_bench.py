@@ -113,3 +113,39 @@ def test_the_update_floors_count_the_networks_and_scale_with_the_worlds(tmp_path
     forward = 2 * (137 * 128 + 128 * 128 + 128 * 4) + 2 * (65 * 256 + 256 * 256 + 256 * 1)
     assert 2 * 2 * forward < small["flops_per_training_row"] < 2 * 3 * forward * 1.1
     assert small["flops"] == pytest.approx(4 * small["flops_per_rollout_step"] + 2 * 8 * 4 * small["flops_per_training_row"], rel=1e-6)
+
+
+_SPLIT_CHECK = r"""
+import json, sys
+import jax, numpy as np
+jax.config.update("jax_num_cpu_devices", 2)
+from defoneos_mava.bench import physics
+row = physics.Row("jax", "strix", drones=2, worlds=4, ticks=3, devices=2)
+run, state0 = physics.build_run(row)
+key = jax.random.PRNGKey(7)
+split = run(state0, key)
+# Each device must fly its two worlds as one program on one device flies them with its folded key.
+ticks, state1, cmd = physics.problem(row)
+one = jax.jit(ticks)
+halves = [one(jax.tree.map(lambda a: a[2 * d : 2 * d + 2], state1), cmd[2 * d : 2 * d + 2], jax.random.fold_in(key, d)) for d in range(2)]
+worst = max(float(np.max(np.abs(np.asarray(split.pos)[2 * d : 2 * d + 2] - np.asarray(h.pos)))) for d, h in enumerate(halves))
+print(json.dumps({"shards": len(split.pos.sharding.device_set), "worst": worst}))
+"""
+
+
+def test_split_over_host_devices_each_device_flies_its_worlds_as_one_device_would():
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", _SPLIT_CHECK], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["shards"] == 2
+    assert result["worst"] < 1e-5  # the same arithmetic in two programs of different sizes
+
+
+def test_a_split_that_does_not_divide_the_worlds_is_one_clear_error_and_writes_nothing(tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    cmd = [sys.executable, "-m", "defoneos_mava.bench", "physics", "--backends", "jax", "--drones", "2", "--total", "8,6", "--devices", "1,2", "--output", str(tmp_path)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode != 0
+    assert "Traceback" not in out.stderr and "--devices" in out.stderr and "3 worlds" in out.stderr
+    assert not any(tmp_path.iterdir())

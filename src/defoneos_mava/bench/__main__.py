@@ -106,6 +106,7 @@ def run_physics(args: argparse.Namespace) -> dict:
     unrolls, barriers = choice[args.unroll], choice[args.stage_barriers]
     if max(args.devices) > 1:
         _host_devices(max(args.devices))
+        _check_split(args.total, args.drones, args.devices)  # before any row, so a bad split writes nothing
     rows = []
     for total in args.total:
         for drones in args.drones:
@@ -156,6 +157,24 @@ def _host_devices(n: int) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError as err:
         raise UserError(f"cannot give the CPU {n} devices: {err}", field="--devices", fix="run the benchmark in a fresh process") from None
+
+
+def _check_split(totals: list[int], drones_per_world: list[int], devices: list[int]) -> None:
+    import jax
+
+    present = len(jax.devices())
+    for n in devices:
+        if n > present:
+            raise UserError(f"{n} devices asked for, {present} present ({jax.default_backend()})", field="--devices", fix="ask for at most the devices this machine has")
+        for total in totals:
+            for drones in drones_per_world:
+                worlds = max(1, total // drones)
+                if worlds % n:
+                    raise UserError(
+                        f"{worlds} worlds ({total} drones in flight, {drones} a world) do not split evenly over {n} devices",
+                        field="--devices",
+                        fix="use drones in flight that give a multiple of the device count in worlds",
+                    )
 
 
 def over_mjx(rows: list[dict]) -> list[dict]:

@@ -49,6 +49,16 @@ class Row:
 
 
 def build_run(row: Row):
+    """The timed call, ``run(state, key)``, and the state it starts from."""
+    ticks, state0, cmd = problem(row)
+    if row.devices == 1:
+        return jax.jit(lambda state, key: ticks(state, cmd, key)), state0
+    return _split_over_devices(row, ticks, state0, cmd)
+
+
+def problem(row: Row):
+    """What a row flies: ``ticks(state, commands, key)`` (``row.ticks`` ticks of any number of
+    worlds), the starting state and the commands, each with a leading worlds axis."""
     config = row.config()
     drones, worlds = row.drones, row.worlds
     params = sim.make_params(config, row.airframe, dt=0.05)
@@ -68,9 +78,7 @@ def build_run(row: Row):
 
         return jax.lax.scan(body, state, jax.random.split(key, row.ticks))[0]
 
-    if row.devices == 1:
-        return jax.jit(lambda state, key: ticks(state, cmd, key)), state0
-    return _split_over_devices(row, ticks, state0, cmd)
+    return ticks, state0, cmd
 
 
 def _split_over_devices(row: Row, ticks, state0, cmd):
