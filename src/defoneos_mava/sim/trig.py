@@ -8,10 +8,10 @@ minimax polynomials of Cephes' ``sinf``, ``cosf`` and ``atanf``), so every opera
 vectorises on the CPU and runs as ordinary arithmetic on a GPU.
 
 Accuracy, checked in ``tests/test_trig.py`` against float64 NumPy: sine and cosine within
-2e-7 absolute for |x| <= 1e4 (the reduction keeps about that up to |x| ~ 1e5; physics angles
-are a few radians), arctangent within 3 float32 ulps of the true angle. NaN in gives NaN out. ``atan2`` reads a
-negative zero as a positive one (IEEE's atan2 gives pi, not 0, for (0, -0)): no physics value
-depends on it, and comparisons are all the GPU kernel's lowering needs.
+2e-7 absolute for |x| <= 1e4 (the reduction's error grows with |x| beyond that; physics angles
+are a few radians), arctangent within 3 float32 ulps of the true angle. NaN in gives NaN out.
+``atan2`` reads a negative zero as a positive one (IEEE's atan2 gives pi, not 0, for (0, -0)):
+no physics value depends on it, and comparisons are all the GPU kernel's lowering needs.
 """
 
 from __future__ import annotations
@@ -21,8 +21,9 @@ import math
 import jax
 import jax.numpy as jnp
 
-# pi/2 split into three float32 parts (Cephes' DP1..DP3 times two): j * _PIO2_A is exact for
-# |j| < 2**14, so the reduced argument keeps its low bits.
+# pi/2 split into three float32 parts (Cephes' DP1..DP3 times two). The first has 8 significant
+# bits and the second 13, so j times each is exact for |j| < 2**16 and 2**11 (|x| < 3,200): the
+# reduced argument keeps its low bits.
 _PIO2_A = 1.5703125
 _PIO2_B = 4.837512969970703125e-4
 _PIO2_C = 7.549789948768648e-8
