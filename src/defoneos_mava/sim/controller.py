@@ -256,11 +256,13 @@ def rate_control(
     return m3.clip(torque, -1.0, 1.0), where(airborne, new_int, rate_int)
 
 
-def allocate(mixer: Vec, torque_scale: Vec, f_max: jax.Array, collective: jax.Array, torque: Vec) -> Vec:
+def allocate(mixer: Vec, torque_scale: Vec, f_max: jax.Array, collective: jax.Array, torque: Vec, materialise: Callable = lambda v: v) -> Vec:
     """Rotor thrusts (a Vec over rotors, N) from normalised collective thrust and torque, with
     PX4's airmode-off priorities: reduce thrust (never raise it), then roll/pitch, then yaw.
 
     ``mixer[j]`` is column j of the inverse allocation (rotor thrust per unit of wrench j).
+    ``materialise`` (the CPU stage barrier) keeps XLA from computing the thrust-limited rotor
+    thrusts and the yaw scale, which every rotor reads, again for each rotor.
     """
     tau = torque * torque_scale
     c = (mixer[0] * (collective * 4.0 * f_max)).sum() * 0.25
@@ -271,7 +273,7 @@ def allocate(mixer: Vec, torque_scale: Vec, f_max: jax.Array, collective: jax.Ar
     c = jnp.maximum(jnp.minimum(c, f_max - rp_hi), 0.0)
     k_hi = jnp.where(rp_hi > 0, (f_max - c) / jnp.maximum(rp_hi, 1e-12), 1.0)
     k_lo = jnp.where(rp_lo < 0, c / jnp.maximum(-rp_lo, 1e-12), 1.0)
-    u = rp * jnp.clip(jnp.minimum(k_hi, k_lo), 0.0, 1.0) + c
+    u, yaw = materialise((rp * jnp.clip(jnp.minimum(k_hi, k_lo), 0.0, 1.0) + c, yaw))
 
     # How much of its yaw share each rotor can take: up to full thrust or down to none (one
     # divide per rotor, not one per side).
@@ -280,6 +282,6 @@ def allocate(mixer: Vec, torque_scale: Vec, f_max: jax.Array, collective: jax.Ar
         u,
         yaw,
     )
-    s = jnp.clip(room.min(), 0.0, 1.0)
+    s = materialise(jnp.clip(room.min(), 0.0, 1.0))
     return m3.clip(u + yaw * s, 0.0, f_max)
 

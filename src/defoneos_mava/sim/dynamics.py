@@ -13,6 +13,8 @@ see ``math3d``), except the battery and voltage helpers, which are layout-agnost
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 
@@ -54,19 +56,23 @@ def angular_acceleration(af: AirframeParams, omega: Vec, torque: Vec) -> Vec:
     return (torque - m3.cross(omega, af.inertia * omega)) / af.inertia
 
 
-def integrate_quat(q: Vec, omega: Vec, h: jax.Array) -> Vec:
-    """Body-rate exponential map: q <- q * exp(omega h / 2)."""
-    return m3.quat_normalize(m3.quat_mul(q, m3.quat_from_rotation_vector(omega * h)))
+def integrate_quat(q: Vec, omega: Vec, h: jax.Array, materialise: Callable = lambda v: v) -> Vec:
+    """Body-rate exponential map: q <- q * exp(omega h / 2). ``materialise`` (the CPU stage
+    barrier) keeps XLA from computing the rotation's quaternion, and the product it normalises,
+    again for each of the four components that read them."""
+    turn = materialise(m3.quat_from_rotation_vector(omega * h))
+    return m3.quat_normalize(materialise(m3.quat_mul(q, turn)))
 
 
-def integrate_euler(af: AirframeParams, s: DroneState, fr: Forces, h: jax.Array) -> DroneState:
-    """Semi-implicit (symplectic) Euler: velocities first, positions with the new velocities."""
+def integrate_euler(af: AirframeParams, s: DroneState, fr: Forces, h: jax.Array, materialise: Callable = lambda v: v) -> DroneState:
+    """Semi-implicit (symplectic) Euler: velocities first, positions with the new velocities
+    (``materialise``: see ``integrate_quat``)."""
     accel = fr.force_world * (1.0 / af.mass)
     ang_accel = angular_acceleration(af, s.omega, fr.torque_body)
     vel = s.vel + accel * h
     omega = s.omega + ang_accel * h
     return replace(
-        s, pos=s.pos + vel * h, vel=vel, quat=integrate_quat(s.quat, omega, h), omega=omega, accel=accel, ang_accel=ang_accel
+        s, pos=s.pos + vel * h, vel=vel, quat=integrate_quat(s.quat, omega, h, materialise), omega=omega, accel=accel, ang_accel=ang_accel
     )
 
 

@@ -185,7 +185,7 @@ def jax_integrator(config: SimConfig) -> Integrate:
     """The hand-written rigid-body step the config asks for (semi-implicit Euler or RK4)."""
     if config.integrator == "rk4":
         return lambda q, s, fr: dyn.integrate_rk4(q.airframe, s, q.h, q.air_density, q.wind)
-    return lambda q, s, fr: dyn.integrate_euler(q.airframe, s, fr, q.h)
+    return lambda q, s, fr: dyn.integrate_euler(q.airframe, s, fr, q.h, _stage_barrier(config))
 
 
 def stage_barriers_on(config: SimConfig) -> bool:
@@ -219,7 +219,7 @@ def rotor_targets(config: SimConfig, q: SubstepInputs, s: DroneState) -> tuple[V
         collective = command[0]
         rate_sp = m3.clip(Vec(command[1], command[2], command[3]), -cp.rate_max, cp.rate_max)
     torque, rate_int, collective = materialise((*ctl.rate_control(cp, rate_sp, s.omega, s.ang_accel, s.ctrl.rate_int, airborne, h), collective))
-    f_target = materialise(ctl.allocate(af.mixer, af.torque_scale, f_max, collective, torque))
+    f_target = materialise(ctl.allocate(af.mixer, af.torque_scale, f_max, collective, torque, materialise))
     dead = s.crashed | battery_dead(s.soc, s.voltage, af.cells, af.cell_v_cutoff)
     limit = jnp.where(dead, 0.0, dyn.max_rotor_speed_available(af, s.voltage))
     inv_kf = 1.0 / af.kf
