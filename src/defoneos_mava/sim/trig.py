@@ -1,8 +1,9 @@
 """Sine, cosine and arctangent written as polynomials of plain arithmetic.
 
-XLA's CPU backend calls the C library's scalar ``sinf``, ``cosf`` and ``atan2f`` once per
-element, while it compiles multiplies, adds, divides and selects to 8-wide AVX2 instructions. In
-a physics substep one ``atan2`` cost as much as the whole rate controller and allocation. These
+On the CPU, XLA's ``sin``, ``cos`` and ``atan2`` were far slower than its arithmetic: in a
+one-core trace of the physics the ``atan2`` kernel alone took 14 ns a drone-substep, nearly as
+much as the rate controller and the allocation together (benchmarks/README.md; which code XLA
+emits for them was not read, but the cost is that of one scalar library call an element). These
 versions are the classical single-precision ones (Cody-Waite argument reduction and the
 minimax polynomials of Cephes' ``sinf``, ``cosf`` and ``atanf``), so every operation in them
 vectorises on the CPU and runs as ordinary arithmetic on a GPU.
