@@ -165,18 +165,33 @@ def test_ippo_trains_a_finite_chunk():
     assert bool(metrics["finite"])
 
 
-def test_selfplay_chunk_counts_each_opponents_games_and_a_snapshot_slot_flies_red():
-    from defoneos_mava.learn.selfplay import SCRIPTED, SnapshotPool
+def _selfplay_learner(scripted: int):
+    """A small self-play learner: two opponent groups, ``scripted`` of them the scripted red team."""
     from defoneos_mava.struct import replace
 
     env, params = make("selfplay-v0")
     params = replace(params, episode_ticks=jnp.int32(30))
+    config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "scripted_opponents": scripted, "rollout_len": 32, "updates_per_chunk": 1})
+    return make_learner(config, env, params)
 
-    def learner_with(scripted: int):
-        config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "scripted_opponents": scripted, "rollout_len": 32, "updates_per_chunk": 1})
-        return make_learner(config, env, params)
 
-    learner = learner_with(1)  # group 0 plays a snapshot, group 1 the scripted red team
+def _a_wild_red_changes_the_update(learner, state, actor) -> bool:
+    """Whether one update trains a different actor when both opponent slots hold ``actor`` and
+    when they hold a copy that flies hard north-east: it does wherever a snapshot flies red."""
+    from defoneos_mava.struct import replace
+
+    wild = jax.tree_util.tree_map(lambda a: a, actor)
+    wild["layers"][-1]["b"] = jnp.full_like(wild["layers"][-1]["b"], 3.0)
+    stack = lambda red: jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), red)
+    trained = lambda red: jax.tree_util.tree_leaves(learner.update_chunk(replace(state, opponents=stack(red)))[0].actor)
+    return not all(bool(jnp.array_equal(x, y)) for x, y in zip(trained(actor), trained(wild), strict=True))
+
+
+def test_selfplay_chunk_counts_each_opponents_games_and_a_snapshot_slot_flies_red():
+    from defoneos_mava.learn.selfplay import SCRIPTED, SnapshotPool
+    from defoneos_mava.struct import replace
+
+    learner = _selfplay_learner(1)  # group 0 plays a snapshot, group 1 the scripted red team
     state = learner.init(jax.random.PRNGKey(0))
     pool = SnapshotPool.empty()
     pool.add(state.actor, "start")
@@ -187,14 +202,7 @@ def test_selfplay_chunk_counts_each_opponents_games_and_a_snapshot_slot_flies_re
     _, m = learner.update_chunk(replace(state, opponents=pool.stacked(slots)))
     outcomes = np.asarray(m["outcomes"])
     assert outcomes.shape == (2, 3) and outcomes.sum() == float(m["episodes"]) > 0
-
-    # A red actor that flies hard north-east changes the game wherever a snapshot flies red.
-    wild = jax.tree_util.tree_map(lambda a: a, pool.snapshots[0])
-    wild["layers"][-1]["b"] = jnp.full_like(wild["layers"][-1]["b"], 3.0)
-    stack = lambda actor: jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), actor)
-    same = lambda a, b: all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
-    trained = lambda lrn, red: lrn.update_chunk(replace(state, opponents=stack(red)))[0].actor
-    assert not same(trained(learner, pool.snapshots[0]), trained(learner, wild))  # group 0 flies the snapshot
+    assert _a_wild_red_changes_the_update(learner, state, pool.snapshots[0])  # group 0 flies the snapshot
 
     before = pool.ratings["learner"]
     pool.score(slots[:1], np.array([[4, 0, 0]]))  # the learner won everything against "later"
@@ -209,20 +217,12 @@ def test_selfplay_chunk_counts_each_opponents_games_and_a_snapshot_slot_flies_re
 @pytest.mark.slow  # a second learner's compile; the default run counts the scripted slot's games
 def test_with_every_slot_scripted_no_snapshot_flies_red():
     from defoneos_mava.learn.selfplay import SnapshotPool
-    from defoneos_mava.struct import replace
 
-    env, params = make("selfplay-v0")
-    params = replace(params, episode_ticks=jnp.int32(30))
-    config = TINY.model_copy(update={"num_worlds": 8, "opponent_pool": 2, "scripted_opponents": 2, "rollout_len": 32, "updates_per_chunk": 1})
-    learner = make_learner(config, env, params)
+    learner = _selfplay_learner(2)
     state = learner.init(jax.random.PRNGKey(0))
     pool = SnapshotPool.empty()
     pool.add(state.actor, "start")
-    wild = jax.tree_util.tree_map(lambda a: a, pool.snapshots[0])
-    wild["layers"][-1]["b"] = jnp.full_like(wild["layers"][-1]["b"], 3.0)
-    stack = lambda actor: jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), actor)
-    trained = lambda red: jax.tree_util.tree_leaves(learner.update_chunk(replace(state, opponents=stack(red)))[0].actor)
-    assert all(bool(jnp.array_equal(x, y)) for x, y in zip(trained(pool.snapshots[0]), trained(wild)))
+    assert not _a_wild_red_changes_the_update(learner, state, pool.snapshots[0])
 
 
 def test_kickstarting_pulls_the_policy_towards_the_scripted_pilot_and_then_lets_go():

@@ -160,21 +160,12 @@ def _host_devices(n: int) -> None:
 
 
 def _check_split(totals: list[int], drones_per_world: list[int], devices: list[int]) -> None:
-    import jax
+    from .physics import check_split
 
-    present = len(jax.devices())
     for n in devices:
-        if n > present:
-            raise UserError(f"{n} devices asked for, {present} present ({jax.default_backend()})", field="--devices", fix="ask for at most the devices this machine has")
         for total in totals:
             for drones in drones_per_world:
-                worlds = max(1, total // drones)
-                if worlds % n:
-                    raise UserError(
-                        f"{worlds} worlds ({total} drones in flight, {drones} a world) do not split evenly over {n} devices",
-                        field="--devices",
-                        fix="use drones in flight that give a multiple of the device count in worlds",
-                    )
+                check_split(max(1, total // drones), n, f" ({total} drones in flight, {drones} a world)")
 
 
 def over_mjx(rows: list[dict]) -> list[dict]:

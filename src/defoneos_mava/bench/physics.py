@@ -88,14 +88,8 @@ def _split_over_devices(row: Row, ticks, state0, cmd):
     program gained 1.07x over one core here (benchmarks/README.md)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    devices = jax.devices()
-    if row.worlds % row.devices or len(devices) < row.devices:
-        raise UserError(
-            f"{row.worlds} worlds over {row.devices} devices ({len(devices)} present)",
-            field="--devices",
-            fix="use a device count that divides the worlds and that this machine has",
-        )
-    mesh = Mesh(np.array(devices[: row.devices]), ("worlds",))
+    check_split(row.worlds, row.devices)
+    mesh = Mesh(np.array(jax.devices()[: row.devices]), ("worlds",))
     split = PartitionSpec("worlds")
 
     def local(state, cmd, key):
@@ -104,6 +98,20 @@ def _split_over_devices(row: Row, ticks, state0, cmd):
     sharded = jax.shard_map(local, mesh=mesh, in_specs=(split, split, PartitionSpec()), out_specs=split)
     state0, cmd = jax.device_put((state0, cmd), NamedSharding(mesh, split))
     return jax.jit(lambda state, key: sharded(state, cmd, key)), state0
+
+
+def check_split(worlds: int, devices: int, context: str = "") -> None:
+    """A clear error unless ``worlds`` split evenly over ``devices`` devices this machine has
+    (``context`` says where the worlds came from)."""
+    present = len(jax.devices())
+    if devices > present:
+        raise UserError(f"{devices} devices asked for, {present} present ({jax.default_backend()})", field="--devices", fix="ask for at most the devices this machine has")
+    if worlds % devices:
+        raise UserError(
+            f"{worlds} worlds{context} do not split evenly over {devices} devices",
+            field="--devices",
+            fix="use drones in flight that give a multiple of the device count in worlds",
+        )
 
 
 def measure(row: Row, repeats: int, trace: bool = False) -> dict[str, Any]:
