@@ -86,3 +86,32 @@ def test_one_world_alone_equals_the_same_world_in_a_batch_of_1024():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert float(jnp.abs(one.pos - pos).max()) > 0.1
 
+
+
+def test_shared_params_under_nested_vmaps_fly_each_world_as_it_flies_alone():
+    """The substeps run every world's drones as one column (``simulator.per_drone_column``). With
+    the parameters shared by all worlds (not batched) and under two nested vmaps, each world
+    still flies bit for bit as it does alone."""
+    config = sim.SimConfig(n_drones=3)
+    env = calm_environment(wind_mean=[2.0, 0.0, 0.0], gust_std=1.0, gyro_bias_walk=0.01)
+    params = sim.make_params(config, ["strix", "crazyflie", "strix"], environment=env)
+    step = sim.make_step(config)
+    over_worlds = lambda f: jax.vmap(f, in_axes=(None, 0, 0, 0))
+    nested, single = jax.jit(over_worlds(over_worlds(step))), jax.jit(step)
+    pos = jnp.array([[0.0, 0.0, -5.0], [3.0, 0.0, -5.0], [0.0, 3.0, -5.0]])
+    states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (2, 4, *x.shape)), sim.init_state(params, pos))
+    cmds = jax.random.uniform(jax.random.PRNGKey(4), (2, 4, 3, 4), minval=-3.0, maxval=3.0)
+    alone = {(i, j): jax.tree_util.tree_map(lambda x: x[i, j], states) for i in range(2) for j in range(4)}
+    for k in jax.random.split(jax.random.PRNGKey(5), 8):
+        keys = jax.random.split(k, 8).reshape(2, 4, -1)
+        states = nested(params, states, cmds, keys)
+        alone = {(i, j): single(params, s, cmds[i, j], keys[i, j]) for (i, j), s in alone.items()}
+    for (i, j), s in alone.items():
+        for a, b in zip(jax.tree_util.tree_leaves(s), jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[i, j], states))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(jnp.abs(states.pos - pos).max()) > 0.1
+
+
+def test_a_substep_leaf_that_is_not_one_value_a_drone_is_refused():
+    with np.testing.assert_raises_regex(ValueError, r"shape \(2, 3\) is not one value for each of 3 drones"):
+        sim.as_drone_column({"gains": jnp.zeros((2, 3))}, 3, (3, 1))

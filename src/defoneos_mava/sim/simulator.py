@@ -59,6 +59,11 @@ class SimConfig:
     # the barriers cost 8 % and a 9x longer compile, so None (the default) turns them on where JAX's
     # default backend is the CPU only. The fused backend's single kernel ignores this.
     stage_barriers: bool | None = None
+    # Run the substeps on every world's drones laid out as one column (``per_drone_column``),
+    # which XLA's CPU backend vectorises whole: 1.25x at 16 drones a world on this CPU. On a GPU
+    # the layout changes no kernel, but the column needs any parameter shared by every world
+    # written out once per drone, so None (the default) turns it on where the CPU is the default.
+    drone_column: bool | None = None
     fused_block: int = 128  # drones per kernel program in the fused backend
     fused_warps: int | None = None  # warps per kernel program (None: Pallas' default, 4)
 
@@ -195,6 +200,14 @@ def stage_barriers_on(config: SimConfig) -> bool:
     return config.stage_barriers if config.stage_barriers is not None else jax.default_backend() == "cpu"
 
 
+def drone_column_on(config: SimConfig) -> bool:
+    """Whether this build runs the substeps on a column of drones (``SimConfig.drone_column``).
+    The jax backend only: MJX's model holds one world's drones as they are."""
+    if config.backend != "jax":
+        return False
+    return config.drone_column if config.drone_column is not None else jax.default_backend() == "cpu"
+
+
 def _stage_barrier(config: SimConfig):
     """``lax.optimization_barrier`` between controller stages where the build has them."""
     return jax.lax.optimization_barrier if stage_barriers_on(config) else (lambda values: values)
@@ -297,6 +310,55 @@ def finish_tick(config: SimConfig, params: SimParams, state: DroneState) -> Dron
     return state
 
 
+def as_drone_column(tree, n_drones: int, shape: tuple[int, ...]):
+    """Every leaf of ``tree``, one value per drone (or one for all, which stays one), reshaped
+    to ``shape``, ``(n_drones, 1)`` or ``(n_drones,)``."""
+
+    def reshape(x: jax.Array) -> jax.Array:
+        if x.size not in (1, n_drones):
+            raise ValueError(f"a substep leaf of shape {x.shape} is not one value for each of {n_drones} drones")
+        return x.reshape(shape if x.size == n_drones else (1,) * len(shape))
+
+    return jax.tree.map(reshape, tree)
+
+
+def per_drone_column(fn: Callable, n_drones: int) -> Callable:
+    """``fn(*args)``, whose leaves hold one value per drone of a world and which treats every
+    drone alone, run on the drones laid out as a column, ``(n, 1)``, and under ``jax.vmap`` on
+    all the worlds' drones as one column.
+
+    XLA's CPU backend compiles an elementwise kernel over the ``(worlds, drones)`` arrays a vmap
+    makes of a world's ``(drones,)`` into code that builds its vectors one element at a time
+    (a fused multiply-add and select kernel of the substep: 967 instructions, 480 of them
+    element inserts, against 55 over a column), and an elementwise kernel over a plain vector
+    with its reciprocal square roots and divides one element at a time. Over a column, each is
+    a plain loop that LLVM vectorises whole (docs/physics.md). So ``fn`` runs on columns, and
+    under ``jax.vmap`` the batching rule folds the worlds into the drones first (broadcasting
+    what every world shares), calls the column function once, and unfolds the result; nested
+    vmaps fold in turn. Every drone's arithmetic is the same in any layout; only the loops change.
+    """
+
+    def on_columns(*args):
+        out = fn(*as_drone_column(args, n_drones, (n_drones, 1)))
+        return jax.tree.map(lambda y: jnp.broadcast_to(y, (n_drones, 1)).reshape((n_drones,)), out)
+
+    over_worlds = jax.custom_batching.custom_vmap(on_columns)
+
+    @over_worlds.def_vmap
+    def _(worlds: int, in_batched, *args):
+        def fold(x: jax.Array, batched: bool) -> jax.Array:
+            if not batched and x.size == 1:  # one value for all: it broadcasts within the kernels
+                return x
+            x = x if batched else jnp.broadcast_to(x, (worlds, *x.shape))
+            return x.reshape((worlds * n_drones,))
+
+        flat = jax.tree.map(fold, args, tuple(in_batched))
+        out = per_drone_column(fn, worlds * n_drones)(*flat)
+        return jax.tree.map(lambda y: y.reshape((worlds, n_drones)), out), jax.tree.map(lambda _: True, out)
+
+    return over_worlds
+
+
 def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | AirframeSpec] | None = None) -> StepFn:
     """Build the tick function of one world for ``config``; batch it with ``jax.vmap``.
 
@@ -314,12 +376,18 @@ def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | 
     else:
         integrate = jax_integrator(config)
 
+    def run_substeps(inputs: SubstepInputs, soa: DroneState) -> DroneState:
+        body = lambda _, s: substep(config, integrate, inputs, s)
+        return jax.lax.fori_loop(0, config.substeps, body, soa, unroll=config.unroll)
+
+    if drone_column_on(config):
+        run_substeps = per_drone_column(run_substeps, config.n_drones)
+
     def step(params: SimParams, state: DroneState, command: jax.Array, key: jax.Array) -> DroneState:
         with part("inputs"):
             state, inputs = tick_inputs(config, params, state, command, key)
         with part("substeps"):
-            body = lambda _, s: substep(config, integrate, inputs, s)
-            soa = jax.lax.fori_loop(0, config.substeps, body, state_to_soa(state), unroll=config.unroll)
+            soa = run_substeps(inputs, state_to_soa(state))
         with part("collisions"):
             return finish_tick(config, params, state_from_soa(soa))
 
