@@ -87,7 +87,6 @@ def test_one_world_alone_equals_the_same_world_in_a_batch_of_1024():
     assert float(jnp.abs(one.pos - pos).max()) > 0.1
 
 
-
 def test_shared_params_under_nested_vmaps_fly_each_world_as_it_flies_alone():
     """The substeps run every world's drones as one column (``simulator.per_drone_column``). With
     the parameters shared by all worlds (not batched) and under two nested vmaps, each world

@@ -3,9 +3,8 @@
 Explicit pairwise JAX (D x D per world, D <= 64 in every task), not MJX contacts.
 
 The differences are taken one coordinate at a time rather than as ``(D, D, 3)`` arrays summed
-over their last axis: XLA's CPU backend runs a reduction over a trailing axis of three as a
-loop of its own per element, about 20x slower here than the three terms written out
-(benchmarks/README.md, "Collisions").
+over their last axis, which XLA's CPU backend ran about 20x slower here than the three terms
+written out (benchmarks/README.md, "Notes from the measurements").
 """
 
 from __future__ import annotations

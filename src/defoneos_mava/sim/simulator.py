@@ -60,9 +60,9 @@ class SimConfig:
     # default backend is the CPU only. The fused backend's single kernel ignores this.
     stage_barriers: bool | None = None
     # Run the substeps on every world's drones laid out as one column (``per_drone_column``),
-    # which XLA's CPU backend vectorises whole: 1.25x at 16 drones a world on this CPU. On a GPU
-    # the layout changes no kernel, but the column needs any parameter shared by every world
-    # written out once per drone, so None (the default) turns it on where the CPU is the default.
+    # which XLA's CPU backend vectorises whole: 1.25-1.4x at 16 drones a world on one core here.
+    # It was not measured on a GPU, where it would write any parameter shared by every world out
+    # once per drone, so None (the default) turns it on where JAX's default backend is the CPU.
     drone_column: bool | None = None
     fused_block: int = 128  # drones per kernel program in the fused backend
     fused_warps: int | None = None  # warps per kernel program (None: Pallas' default, 4)
