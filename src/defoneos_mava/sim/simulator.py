@@ -193,11 +193,16 @@ def jax_integrator(config: SimConfig) -> Integrate:
     return lambda q, s, fr: dyn.integrate_euler(q.airframe, s, fr, q.h, _stage_barrier(config))
 
 
+def _cpu_by_default(choice: bool | None) -> bool:
+    """A CPU code-shape option: as chosen, or (None) on where JAX's default backend is the CPU."""
+    return choice if choice is not None else jax.default_backend() == "cpu"
+
+
 def stage_barriers_on(config: SimConfig) -> bool:
     """Whether this build puts barriers between the controller's stages (``SimConfig.stage_barriers``)."""
     if config.backend == "fused":
         return False
-    return config.stage_barriers if config.stage_barriers is not None else jax.default_backend() == "cpu"
+    return _cpu_by_default(config.stage_barriers)
 
 
 def drone_column_on(config: SimConfig) -> bool:
@@ -205,7 +210,7 @@ def drone_column_on(config: SimConfig) -> bool:
     The jax backend only: MJX's model holds one world's drones as they are."""
     if config.backend != "jax":
         return False
-    return config.drone_column if config.drone_column is not None else jax.default_backend() == "cpu"
+    return _cpu_by_default(config.drone_column)
 
 
 def _stage_barrier(config: SimConfig):
