@@ -4,6 +4,7 @@ stepped alone equals the same world inside a batch of 1,024."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from defoneos_mava.sim import airframe as afm
 from defoneos_mava.sim import simulator as sim
@@ -27,12 +29,12 @@ from defoneos_mava.sim import airframe as afm, simulator as sim
 from defoneos_mava.sim.environment import calm_environment, perfect_sensors
 from defoneos_mava.struct import replace
 
-config = sim.SimConfig(n_drones=4)
+config = sim.SimConfig(n_drones=4, backend=sys.argv[2])
 env = calm_environment(wind_mean=[3.0, -2.0, 0.0], gust_std=1.5, gyro_bias_walk=0.01, accel_bias_walk=0.05, gps_spoof_rate=[0.2, 0.0, 0.0])
 params = sim.make_params(config, "strix", environment=env)
 spec = afm.load_airframe("strix")
 params = replace(params, airframe=afm.randomize(params.airframe, afm.randomization_ranges([spec] * 4), jax.random.PRNGKey(7)))
-step = jax.jit(jax.vmap(sim.make_step(config), in_axes=(None, 0, 0, 0)))
+step = jax.jit(sim.make_batched_step(config))
 pos = jnp.array([[0, 0, -10.0], [5, 0, -10.0], [0, 5, -10.0], [5, 5, -10.0]])
 state = jax.vmap(lambda _: sim.init_state(params, pos))(jnp.arange(8))
 key = jax.random.PRNGKey(int(sys.argv[1]))
@@ -47,17 +49,18 @@ print(digest.hexdigest())
 """
 
 
-def run_fresh(seed: int) -> str:
+def run_fresh(seed: int, backend: str = "jax") -> str:
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, "-c", TRAJECTORY_SCRIPT, str(seed)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    out = subprocess.run([sys.executable, "-c", TRAJECTORY_SCRIPT, str(seed), backend], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr
     return out.stdout.strip().splitlines()[-1]
 
 
-def test_same_key_bit_identical_in_two_fresh_processes():
-    first, second = run_fresh(11), run_fresh(11)
+@pytest.mark.parametrize("backend", ["jax", pytest.param("native", marks=pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None, reason="no C++ compiler"))])
+def test_same_key_bit_identical_in_two_fresh_processes(backend):
+    first, second = run_fresh(11, backend), run_fresh(11, backend)
     assert first == second
-    assert run_fresh(12) != first
+    assert run_fresh(12, backend) != first
 
 
 def test_one_world_alone_equals_the_same_world_in_a_batch_of_1024():

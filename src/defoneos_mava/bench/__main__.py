@@ -27,8 +27,8 @@ def _ints(text: str) -> list[int]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m defoneos_mava.bench", description=__doc__)
     sub = p.add_subparsers(dest="bench", required=True)
-    ph = sub.add_parser("physics", help="physics ticks: drone-ticks/s for both backends")
-    ph.add_argument("--backends", default="jax,mjx", help="comma list of jax, fused, mjx")
+    ph = sub.add_parser("physics", help="physics ticks: drone-ticks/s for each backend")
+    ph.add_argument("--backends", default="jax,mjx", help="comma list of jax, native, fused, mjx")
     ph.add_argument("--blocks", type=_ints, default=[128], help="fused backend: drones per kernel program")
     ph.add_argument("--warps", type=_ints, default=[4], help="fused backend: warps per kernel program (GPU)")
     ph.add_argument("--trace", action="store_true", help="trace each row's kernels: time per kernel and per part of the tick")
@@ -53,7 +53,7 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--ids", default=None, help="comma list of registered ids (default: all)")
     ev.add_argument("--worlds", type=_ints, default=[1024], help="comma list of world counts")
     ev.add_argument("--total", type=_ints, default=None, help="comma list of drones in flight, red included (worlds = total / drones per world); overrides --worlds")
-    ev.add_argument("--physics", default="jax", help="comma list of the env's physics backends: jax, fused")
+    ev.add_argument("--physics", default="jax", help="comma list of the env's physics backends: jax, native, fused")
     ev.add_argument("--ticks", type=int, default=50)
     ev.add_argument("--repeats", type=int, default=3)
     ev.add_argument("--trace", action="store_true", help="trace each row's kernels: time per kernel and per part of the step")
@@ -64,7 +64,7 @@ def parser() -> argparse.ArgumentParser:
     tr.add_argument("--worlds", type=_ints, default=[256], help="comma list of world counts")
     tr.add_argument("--rollout-len", type=_ints, default=[64], help="comma list of rollout lengths")
     tr.add_argument("--minibatches", type=_ints, default=[4], help="comma list of minibatch counts")
-    tr.add_argument("--physics", default="jax", help="comma list of the env's physics backends: jax, fused")
+    tr.add_argument("--physics", default="jax", help="comma list of the env's physics backends: jax, native, fused")
     tr.add_argument("--epochs", type=int, default=4)
     tr.add_argument("--repeats", type=int, default=3)
     tr.add_argument("--output", type=Path, default=Path("benchmarks"))
@@ -100,8 +100,8 @@ def run_physics(args: argparse.Namespace) -> dict:
 
     backends = [b for b in args.backends.split(",") if b]
     for b in backends:
-        if b not in ("jax", "fused", "mjx"):
-            raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax, fused and/or mjx")
+        if b not in ("jax", "native", "fused", "mjx"):
+            raise UserError(f"unknown backend {b!r}", field="--backends", fix="use jax, native, fused and/or mjx")
     choice = {"off": [False], "on": [True], "both": [True, False], "auto": [None]}
     unrolls, barriers = choice[args.unroll], choice[args.stage_barriers]
     if max(args.devices) > 1:
@@ -116,6 +116,8 @@ def run_physics(args: argparse.Namespace) -> dict:
                     continue
                 if backend == "jax":
                     variants = [(u, 128, sb, None, d) for d in args.devices for u in unrolls for sb in barriers]
+                elif backend == "native":
+                    variants = [(False, 128, None, None, 1)]  # one device: the kernel runs on XLA's intra-op threads
                 elif backend == "fused":
                     variants = [(False, b, True, w, 1) for b in args.blocks for w in args.warps]
                 else:
@@ -132,7 +134,7 @@ def run_physics(args: argparse.Namespace) -> dict:
                     rows.append(row)
                     _write_physics(args, rows)  # after every row, so a run cut off at its limit keeps what it measured
                     print(
-                        f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend == 'fused' else str(row['stage_barriers']):5s} "
+                        f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend in ('native', 'fused') else str(row['stage_barriers']):5s} "
                         f"block={block if backend == 'fused' else '-':>4} warps={warps or '-'} devices={devices} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
@@ -169,14 +171,14 @@ def _check_split(totals: list[int], drones_per_world: list[int], devices: list[i
 
 
 def over_mjx(rows: list[dict]) -> list[dict]:
-    """Each jax or fused row's throughput over MJX's at the same worlds x drones, from the same run."""
+    """Each jax, native or fused row's throughput over MJX's at the same worlds x drones, from the same run."""
     ratios = []
     for j in rows:
-        if j["backend"] not in ("jax", "fused") or j["unroll"] or j.get("devices", 1) != 1:  # like with like: one device
+        if j["backend"] not in ("jax", "native", "fused") or j["unroll"] or j.get("devices", 1) != 1:  # like with like: one device
             continue
         same_size = [r for r in rows if r["backend"] == "mjx" and (r["drones_per_world"], r["worlds"]) == (j["drones_per_world"], j["worlds"])]
-        # jax against the MJX build with the same stage barriers; fused (which has none) against the first
-        match = [r for r in same_size if j["backend"] == "fused" or r.get("stage_barriers") == j.get("stage_barriers")][:1]
+        # jax against the MJX build with the same stage barriers; the kernels (which have none) against the first
+        match = [r for r in same_size if j["backend"] in ("native", "fused") or r.get("stage_barriers") == j.get("stage_barriers")][:1]
         for r in match:
             ratios.append(
                 {

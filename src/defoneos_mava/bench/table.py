@@ -20,8 +20,8 @@ def _heading(result: dict, title: str, detail: str) -> list[str]:
 
 def _barriers(row: dict) -> str:
     """The row's ``stage_barriers``; rows measured before the option existed had none (the
-    cascade fused whole), and the fused backend has no use for them."""
-    if row["backend"] == "fused":
+    cascade fused whole), and the kernel backends have no use for them."""
+    if row["backend"] in ("native", "fused"):
         return ""
     return {True: "yes", False: "no", None: "no"}[row.get("stage_barriers")]
 

@@ -173,7 +173,7 @@ class Task(Protocol):
         """(N, 4) normalised actions of a hand-written baseline."""
 
 
-PhysicsBackend = Literal["jax", "fused"]
+PhysicsBackend = Literal["jax", "native", "fused"]
 PHYSICS_BACKENDS: tuple[str, ...] = get_args(PhysicsBackend)  # the env's tick: simulator backends that step a batch of worlds
 
 
@@ -188,9 +188,10 @@ class SwarmEnv:
     n_adversaries: int = 0
     adversary_airframe: str | None = None  # default: the blue airframe
     rewards: RewardProgram | None = None  # default: the project registry's program for the family
-    # The physics backend of the tick: "jax" (XLA, per world) or "fused" (one Pallas kernel per
-    # block of drones over the whole batch; tolerance-equal to "jax", not bit-equal, so a run and
-    # its replay must use the same one). ``step`` on one world runs "fused" as a batch of one.
+    # The physics backend of the tick: "jax" (XLA, per world), "native" (one compiled CPU vector
+    # loop over the whole batch) or "fused" (one Pallas kernel per block of drones, for a GPU).
+    # The kernels are tolerance-equal to "jax", not bit-equal, so a run and its replay must use
+    # the same one. ``step`` on one world runs a kernel backend as a batch of one.
     physics: PhysicsBackend = "jax"
 
     @functools.cached_property
@@ -377,7 +378,7 @@ class SwarmEnv:
         command = command.at[: self.n_agents].set(shielded.setpoint)
         if self.physics == "jax":
             drones = sim.make_step(self.sim_config)(state.sim_params, state.sim, command, keys[1])
-        else:  # the fused kernel steps batches: this world as a batch of one
+        else:  # the kernels step batches: this world as a batch of one
             one = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
             batch = self._physics_batch(one(state.sim_params), one(state.sim), one(command), one(keys[1]))
             drones = jax.tree_util.tree_map(lambda x: x[0], batch)
@@ -385,7 +386,7 @@ class SwarmEnv:
 
     def _physics_batch(self, sim_params: sim.SimParams, drones: DroneState, command: jax.Array, keys: jax.Array) -> DroneState:
         """The physics tick of a batch of worlds (leading axis), each with its own parameters:
-        ``vmap`` of the one-world tick for "jax", whole-batch kernels for "fused"."""
+        ``vmap`` of the one-world tick for "jax", whole-batch kernels for "native" and "fused"."""
         return sim.make_batched_step(self.sim_config, params_batched=True)(sim_params, drones, command, keys)
 
     @staticmethod

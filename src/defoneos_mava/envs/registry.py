@@ -99,7 +99,7 @@ REGISTRY: dict[str, Callable[[], tuple[SwarmEnv, EnvParams]]] = {
 
 def make(env_id: str, physics: str = "jax") -> tuple[SwarmEnv, EnvParams]:
     """The env and its stage parameters for a registered id, its physics on the ``physics``
-    backend ("jax" or "fused", ``SwarmEnv.physics``)."""
+    backend ("jax", "native" or "fused", ``SwarmEnv.physics``)."""
     if physics not in PHYSICS_BACKENDS:
         raise UserError(f"unknown physics backend {physics!r}", field="physics", fix=f"use one of {list(PHYSICS_BACKENDS)}")
     try:

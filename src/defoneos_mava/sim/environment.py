@@ -65,18 +65,37 @@ def perfect_sensors(**overrides) -> SensorParams:
     return SensorParams(**values)
 
 
-def advance_disturbances(env: EnvironmentParams, s: DroneState, key: jax.Array, dt: jax.Array) -> DroneState:
-    """One control tick of the slow processes (exact OU discretisation for gusts)."""
+@pytree_dataclass
+class DisturbanceNoise:
+    """One tick's standard normal draws for the slow processes, each shaped like the gust."""
+
+    gust: jax.Array
+    gyro: jax.Array
+    accel: jax.Array
+
+
+def disturbance_noise(key: jax.Array, shape: tuple[int, ...]) -> DisturbanceNoise:
     k_gust, k_gyro, k_acc = jax.random.split(key, 3)
-    shape = s.gust.shape
+    return DisturbanceNoise(*(jax.random.normal(k, shape) for k in (k_gust, k_gyro, k_acc)))
+
+
+def apply_disturbances(env: EnvironmentParams, s: DroneState, noise: DisturbanceNoise, dt: jax.Array) -> DroneState:
+    """One control tick of the slow processes from its draws (exact OU discretisation for
+    gusts). Fields are arrays with a trailing axis, or ``Vec``s (the native kernel)."""
     decay = jnp.exp(-dt / env.gust_tau)
-    spread = env.gust_std * jnp.sqrt(1.0 - decay**2) * jnp.asarray(GUST_AXIS_SCALE)
-    gust = s.gust * decay + spread * jax.random.normal(k_gust, shape)
+    axis_scale = Vec(*GUST_AXIS_SCALE) if isinstance(s.gust, Vec) else jnp.asarray(GUST_AXIS_SCALE)
+    spread = env.gust_std * jnp.sqrt(1.0 - decay**2) * axis_scale
+    gust = s.gust * decay + spread * noise.gust
     sq = jnp.sqrt(dt)
-    gyro_bias = s.gyro_bias + env.gyro_bias_walk * sq * jax.random.normal(k_gyro, shape)
-    accel_bias = s.accel_bias + env.accel_bias_walk * sq * jax.random.normal(k_acc, shape)
+    gyro_bias = s.gyro_bias + env.gyro_bias_walk * sq * noise.gyro
+    accel_bias = s.accel_bias + env.accel_bias_walk * sq * noise.accel
     gps_spoof = s.gps_spoof + env.gps_spoof_rate * dt
     return replace(s, gust=gust, gyro_bias=gyro_bias, accel_bias=accel_bias, gps_spoof=gps_spoof)
+
+
+def advance_disturbances(env: EnvironmentParams, s: DroneState, key: jax.Array, dt: jax.Array) -> DroneState:
+    """One control tick of the slow processes."""
+    return apply_disturbances(env, s, disturbance_noise(key, s.gust.shape), dt)
 
 
 def wind_at(env: EnvironmentParams, s: DroneState) -> jax.Array:

@@ -101,22 +101,45 @@ def _state_fields(moving: dict) -> dict:
     return {**fields, "ctrl": ControllerState(vel_int=moving["vel_int"], rate_int=moving["rate_int"])}
 
 
+def _vehicle_operands(params: SimParams, params_batched: bool) -> dict[tuple[str, str], tuple[jax.Array, _Operand]]:
+    """The airframe's and the controller's fields, one row per drone of a world (and per world
+    if ``params_batched``)."""
+    operands = {}
+    for group, obj in (("airframe", params.airframe), ("controller", params.controller)):
+        for f in dataclasses.fields(obj):
+            array = getattr(obj, f.name)
+            operands[group, f.name] = array, _operand(array, per_drone=True, batched=params_batched)
+    return operands
+
+
 def _operands(
     moving: dict[str, jax.Array], params: SimParams, gust: jax.Array, commands: jax.Array, params_batched: bool
 ) -> dict[tuple[str, str], tuple[jax.Array, _Operand]]:
     """Every array the kernel reads, with where it finds each drone's values: (group, field) ->
     (array, layout). The moving state comes first, in the order the kernel writes it back."""
     operands = {("state", name): (array, _operand(array, per_drone=True, batched=True)) for name, array in moving.items()}
-    for group, obj in (("airframe", params.airframe), ("controller", params.controller)):
-        for f in dataclasses.fields(obj):
-            array = getattr(obj, f.name)
-            operands[group, f.name] = array, _operand(array, per_drone=True, batched=params_batched)
+    operands |= _vehicle_operands(params, params_batched)
     operands["tick", "command"] = commands, _operand(commands, per_drone=True, batched=True)
     operands["tick", "gust"] = gust, _operand(gust, per_drone=True, batched=True)
     env = params.environment
     for name, array in (("wind_mean", env.wind_mean), ("air_density", env.air_density), ("dt", params.dt)):
         operands["tick", name] = array, _operand(array, per_drone=False, batched=params_batched)
     return operands
+
+
+def substeps_of(config: SimConfig, integrate, v: dict) -> dict:
+    """One tick's substeps for the drones whose operands are ``v`` ((group, field) -> a leaf's
+    components as the physics loop holds them, ``_soa``): the new moving state by name. The
+    fused and native kernels both run the physics through here."""
+    af = AirframeParams(**{f.name: v["airframe", f.name] for f in dataclasses.fields(AirframeParams)})
+    controller = ctl.ControllerParams(**{f.name: v["controller", f.name] for f in dataclasses.fields(ctl.ControllerParams)})
+    wind = v["tick", "wind_mean"] + v["tick", "gust"]
+    q = substep_inputs(config, af, controller, v["tick", "command"], wind, v["tick", "dt"], v["tick", "air_density"])
+    # The disturbances are not carried through the substeps (None).
+    names = [name for group, name in v if group == "state"]
+    s = DroneState(**_state_fields({name: v["state", name] for name in names}), **dict.fromkeys(_DISTURBANCES))
+    s = jax.lax.fori_loop(0, config.substeps, lambda _, x: substep(config, integrate, q, x), s)
+    return _moving_state(s)
 
 
 def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: int = BLOCK):
@@ -149,14 +172,7 @@ def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: i
                 op = operands[key][1]
                 base = op.offsets(world, drone, n)
                 v[key] = _soa(op.shape, [pl_triton.load(ref.at[base + c], mask=valid, other=0.0) for c in range(op.size)])
-            af = AirframeParams(**{f.name: v["airframe", f.name] for f in dataclasses.fields(AirframeParams)})
-            controller = ctl.ControllerParams(**{f.name: v["controller", f.name] for f in dataclasses.fields(ctl.ControllerParams)})
-            wind = v["tick", "wind_mean"] + v["tick", "gust"]
-            q = substep_inputs(config, af, controller, v["tick", "command"], wind, v["tick", "dt"], v["tick", "air_density"])
-            # The disturbances are not carried through the substeps (None).
-            s = DroneState(**_state_fields({name: v["state", name] for name in state_names}), **dict.fromkeys(_DISTURBANCES))
-            s = jax.lax.fori_loop(0, config.substeps, lambda _, x: substep(config, integrate, q, x), s)
-            out = _moving_state(s)
+            out = substeps_of(config, integrate, v)
             for ref, name in zip(out_refs, state_names, strict=True):
                 value = out[name]
                 base = operands["state", name][1].offsets(world, drone, n)

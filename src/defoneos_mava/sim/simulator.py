@@ -29,7 +29,7 @@ from .math3d import Vec
 from .state import ControllerState, DroneState, battery_dead, zeros_state
 
 ActionMode = Literal["velocity", "ctbr"]
-Backend = Literal["jax", "mjx", "fused"]
+Backend = Literal["jax", "mjx", "fused", "native"]
 Integrator = Literal["euler", "rk4"]
 
 MIN_PHYSICS_HZ = 200.0
@@ -75,7 +75,7 @@ class SimConfig:
         for name, allowed in (
             ("integrator", ("euler", "rk4")),
             ("action_mode", ("velocity", "ctbr")),
-            ("backend", ("jax", "mjx", "fused")),
+            ("backend", ("jax", "mjx", "fused", "native")),
         ):
             if getattr(self, name) not in allowed:
                 raise UserError(f"{getattr(self, name)!r} is not one of {allowed}", field=name)
@@ -200,7 +200,7 @@ def _cpu_by_default(choice: bool | None) -> bool:
 
 def stage_barriers_on(config: SimConfig) -> bool:
     """Whether this build puts barriers between the controller's stages (``SimConfig.stage_barriers``)."""
-    if config.backend == "fused":
+    if config.backend in ("fused", "native"):
         return False
     return _cpu_by_default(config.stage_barriers)
 
@@ -370,8 +370,8 @@ def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | 
     The mjx backend needs the airframes (its MJCF). The fused backend is batched by nature:
     use ``make_batched_step``.
     """
-    if config.backend == "fused":
-        raise UserError("the fused backend steps whole batches", field="backend", fix="use make_batched_step")
+    if config.backend in ("fused", "native"):
+        raise UserError(f"the {config.backend} backend steps whole batches", field="backend", fix="use make_batched_step")
     if config.backend == "mjx":
         if airframes is None:
             raise UserError("the mjx backend needs the airframes to build its MJCF", field="airframes")
@@ -414,4 +414,8 @@ def make_batched_step(
         from .fused import make_fused_step
 
         return make_fused_step(config, params_batched=params_batched, block=config.fused_block)
+    if config.backend == "native":
+        from .native import make_native_step
+
+        return make_native_step(config, params_batched=params_batched)
     return jax.vmap(make_step(config, airframes), in_axes=(0 if params_batched else None, 0, 0, 0))
