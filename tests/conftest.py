@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +34,9 @@ from defoneos_mava.envs.core import EnvState, SwarmEnv  # noqa: E402
 from defoneos_mava.sim import simulator as sim  # noqa: E402
 
 AIRFRAMES = ["crazyflie", "strix"]
+
+# The native backend compiles C++: without a compiler only its error path can be tested.
+needs_compiler = pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None, reason="no C++ compiler (g++ or $CXX)")
 
 
 class Flight:

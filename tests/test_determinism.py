@@ -4,7 +4,6 @@ stepped alone equals the same world inside a batch of 1,024."""
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import needs_compiler
 
 from defoneos_mava.sim import airframe as afm
 from defoneos_mava.sim import simulator as sim
@@ -56,7 +56,7 @@ def run_fresh(seed: int, backend: str = "jax") -> str:
     return out.stdout.strip().splitlines()[-1]
 
 
-@pytest.mark.parametrize("backend", ["jax", pytest.param("native", marks=pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None, reason="no C++ compiler"))])
+@pytest.mark.parametrize("backend", ["jax", pytest.param("native", marks=needs_compiler)])
 def test_same_key_bit_identical_in_two_fresh_processes(backend):
     first, second = run_fresh(11, backend), run_fresh(11, backend)
     assert first == second

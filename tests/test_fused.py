@@ -1,5 +1,6 @@
 """The fused (Pallas) backend computes the same tick as the XLA path. On the CPU it runs in
-Pallas' interpreter, so this checks the very kernel body the GPU compiles."""
+Pallas' interpreter, so this checks the very kernel body the GPU compiles. The env test flies
+both kernel backends (native and fused)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import needs_compiler
 
 from defoneos_mava.sim import simulator as sim
 
@@ -33,7 +35,8 @@ def test_fused_matches_the_xla_path():
     assert np.abs(a.pos[:, :, :2]).max() > 0.5  # they really flew
 
 
-def test_fused_matches_the_xla_path_with_parameters_per_world():
+@pytest.mark.parametrize("kernel", [pytest.param("native", marks=needs_compiler), "fused"])
+def test_the_kernels_match_the_xla_path_with_parameters_per_world(kernel):
     # As the env flies it: every world its own randomised airframes, wind and density, read by the
     # kernel where they lie (params_batched); two airframes in one world; drones not a multiple
     # of the block.
@@ -43,7 +46,7 @@ def test_fused_matches_the_xla_path_with_parameters_per_world():
     worlds, drones = 5, 3
     airframes = ["strix", "crazyflie", "strix"]
     out = {}
-    for backend in ("jax", "fused"):
+    for backend in ("jax", kernel):
         config = sim.SimConfig(n_drones=drones, backend=backend, fused_block=4)
         base = sim.make_params(config, airframes)
         ranges = randomization_ranges([sim.load_airframe(a) for a in airframes])
@@ -61,7 +64,7 @@ def test_fused_matches_the_xla_path_with_parameters_per_world():
         for t in range(10):
             state = step(params, state, cmd, jax.random.split(jax.random.PRNGKey(t), worlds))
         out[backend] = jax.device_get(state)
-    a, b = out["jax"], out["fused"]
+    a, b = out["jax"], out[kernel]
     for name in ("pos", "vel", "quat", "omega", "rotor_speed", "gust"):
         np.testing.assert_allclose(getattr(b, name), getattr(a, name), atol=2e-4, rtol=1e-4, err_msg=name)
     np.testing.assert_allclose(b.soc, a.soc, atol=1e-6)
@@ -77,9 +80,15 @@ def test_fused_is_deterministic():
         np.testing.assert_array_equal(x, y)
 
 
-@pytest.mark.slow  # a minute here, nearly all of it compiling the interpreted kernel inside the env
-def test_an_env_flies_the_fused_physics_as_it_flies_the_xla_path():
-    # SwarmEnv(physics="fused") steps the whole batch's physics in the kernel, inside the env's
+@pytest.mark.parametrize(
+    "physics",
+    [
+        pytest.param("native", marks=needs_compiler),
+        pytest.param("fused", marks=pytest.mark.slow),  # a minute here, nearly all of it compiling the interpreted kernel inside the env
+    ],
+)
+def test_an_env_flies_the_kernel_physics_as_it_flies_the_xla_path(physics):
+    # SwarmEnv(physics=...) steps the whole batch's physics in the kernel, inside the env's
     # own step: its drones and observations track the XLA env's within float tolerance, in
     # step_batch and in the one-world step.
     import dataclasses
@@ -88,18 +97,18 @@ def test_an_env_flies_the_fused_physics_as_it_flies_the_xla_path():
     from defoneos_mava.envs.registry import make
 
     env, params = make("formation-v0")
-    fused = dataclasses.replace(env, physics="fused")
+    kernel = dataclasses.replace(env, physics=physics)
     worlds = 2
     states = jax.vmap(lambda k: AutoReset(env).reset(k, params))(jax.random.split(jax.random.PRNGKey(4), worlds))
-    step_xla, step_fused = jax.jit(AutoReset(env).step_batch), jax.jit(AutoReset(fused).step_batch)
+    step_xla, step_kernel = jax.jit(AutoReset(env).step_batch), jax.jit(AutoReset(kernel).step_batch)
     a, b = states, states
     for t in range(4):
         acts = jax.random.uniform(jax.random.PRNGKey(t), (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
-        a, b = step_xla(a, acts), step_fused(b, acts)
+        a, b = step_xla(a, acts), step_kernel(b, acts)
     np.testing.assert_allclose(b.sim.pos, a.sim.pos, atol=1e-4)
     np.testing.assert_allclose(b.sim.vel, a.sim.vel, atol=1e-4)
     np.testing.assert_allclose(b.obs.agents_view, a.obs.agents_view, atol=1e-3)
     assert float(jnp.abs(a.sim.vel).max()) > 0.5  # they really flew
-    one = jax.jit(AutoReset(fused).step)(jax.tree_util.tree_map(lambda x: x[0], states), acts[0] * 0)
+    one = jax.jit(AutoReset(kernel).step)(jax.tree_util.tree_map(lambda x: x[0], states), acts[0] * 0)
     alone = jax.jit(AutoReset(env).step)(jax.tree_util.tree_map(lambda x: x[0], states), acts[0] * 0)
     np.testing.assert_allclose(one.sim.pos, alone.sim.pos, atol=1e-4)

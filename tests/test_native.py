@@ -4,24 +4,17 @@ batch, and its failures (no compiler, a damaged cache, keys it cannot reproduce)
 
 from __future__ import annotations
 
-import dataclasses
-import os
-import shutil
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import needs_compiler
 
 from defoneos_mava.errors import UserError
 from defoneos_mava.sim import native
 from defoneos_mava.sim import simulator as sim
-from defoneos_mava.sim.airframe import load_airframe, randomization_ranges, randomize
 from defoneos_mava.sim.environment import calm_environment
-from defoneos_mava.struct import replace
 
-# The backend compiles C++: without a compiler only its error path can be tested.
-needs_compiler = pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None, reason="no C++ compiler (g++ or $CXX)")
 
 WINDY = dict(wind_mean=[3.0, -1.0, 0.0], gust_std=2.0, gyro_bias_walk=0.01, accel_bias_walk=0.05, gps_spoof_rate=[0.1, 0.0, 0.0])
 
@@ -120,33 +113,6 @@ def test_native_flies_what_the_xla_path_flies(config):
 
 
 @needs_compiler
-def test_native_with_parameters_per_world():
-    # As the env flies it: every world its own randomised airframes, wind and air density.
-    worlds, drones = 5, 3
-    airframes = ["strix", "crazyflie", "strix"]
-    out = {}
-    for backend in ("jax", "native"):
-        config = sim.SimConfig(n_drones=drones, backend=backend)
-        base = sim.make_params(config, airframes)
-        ranges = randomization_ranges([load_airframe(a) for a in airframes])
-
-        def world_params(k, w):
-            env = calm_environment(wind_mean=jnp.array([1.0, -0.5, 0.0]) * w, gust_std=0.8, air_density=1.225 - 0.02 * w, gyro_bias_walk=0.01 * w)
-            return replace(base, airframe=randomize(base.airframe, ranges, k), environment=env)
-
-        params = jax.vmap(world_params)(jax.random.split(jax.random.PRNGKey(7), worlds), jnp.arange(worlds, dtype=jnp.float32))
-        pos = jnp.stack([jnp.arange(drones) * 5.0, jnp.zeros(drones), jnp.full((drones,), -10.0)], -1)
-        state = jax.vmap(lambda p: sim.init_state(p, pos))(params)
-        step = jax.jit(sim.make_batched_step(config, airframes, params_batched=True))
-        cmd = jax.random.uniform(jax.random.PRNGKey(1), (worlds, drones, 4), minval=-1.0, maxval=1.0) * jnp.array([3.0, 3.0, 1.0, 0.5])
-        for t in range(10):
-            state = step(params, state, cmd, jax.random.split(jax.random.PRNGKey(t), worlds))
-        out[backend] = jax.device_get(state)
-    assert_close(out["jax"], out["native"])
-    assert np.abs(out["jax"].pos[1:] - out["jax"].pos[:1]).max() > 0.05
-
-
-@needs_compiler
 def test_a_world_alone_is_bit_equal_to_it_in_a_batch_of_1024():
     worlds, pick = 1024, 522  # its drones in both of a block's vectors (16 lanes) and in the next block
     config = sim.SimConfig(n_drones=3, backend="native")
@@ -205,28 +171,3 @@ def test_a_damaged_library_in_the_cache_is_built_again(tmp_path, monkeypatch):
 def test_a_compile_error_shows_the_compilers_message():
     with pytest.raises(RuntimeError, match="compiling the native kernel failed"):
         native.compile_kernel("this is not C++")
-
-
-@needs_compiler
-def test_an_env_flies_the_native_physics_as_it_flies_the_xla_path():
-    # SwarmEnv(physics="native") steps the whole batch's physics in the kernel inside its own
-    # step: drones and observations track the XLA env's, in step_batch and the one-world step.
-    from defoneos_mava.envs.core import AutoReset
-    from defoneos_mava.envs.registry import make
-
-    env, params = make("formation-v0")
-    kernel = dataclasses.replace(env, physics="native")
-    worlds = 3
-    states = jax.vmap(lambda k: AutoReset(env).reset(k, params))(jax.random.split(jax.random.PRNGKey(4), worlds))
-    step_xla, step_native = jax.jit(AutoReset(env).step_batch), jax.jit(AutoReset(kernel).step_batch)
-    a, b = states, states
-    for t in range(6):
-        acts = jax.random.uniform(jax.random.PRNGKey(t), (worlds, env.n_agents, 4), minval=-1.0, maxval=1.0)
-        a, b = step_xla(a, acts), step_native(b, acts)
-    np.testing.assert_allclose(b.sim.pos, a.sim.pos, atol=1e-4)
-    np.testing.assert_allclose(b.sim.vel, a.sim.vel, atol=1e-4)
-    np.testing.assert_allclose(b.obs.agents_view, a.obs.agents_view, atol=1e-3)
-    assert float(jnp.abs(a.sim.vel).max()) > 0.5  # they really flew
-    one = jax.jit(AutoReset(kernel).step)(jax.tree_util.tree_map(lambda x: x[0], states), acts[0] * 0)
-    alone = jax.jit(AutoReset(env).step)(jax.tree_util.tree_map(lambda x: x[0], states), acts[0] * 0)
-    np.testing.assert_allclose(one.sim.pos, alone.sim.pos, atol=1e-4)

@@ -43,19 +43,23 @@ def machine_name() -> str:
 
 def environment_record() -> dict[str, Any]:
     dev = jax.devices()[0]
-    cpu_model = ""
+    cpu: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu_model = line.split(":", 1)[1].strip()
-                break
+            name, _, value = line.partition(":")
+            cpu.setdefault(name.strip(), value.strip())
     except OSError:
         pass
+    flags = (cpu.get("flags") or cpu.get("Features", "")).split()  # x86, Arm
     return {
         "device_kind": dev.device_kind,
         "platform": dev.platform,
         "device_count": jax.device_count(),
-        "cpu_model": cpu_model,
+        "cpu_model": cpu.get("model name", ""),
+        # A "model name" can hide the generation ("AMD EPYC"): family and model name it, and the
+        # widest vector unit is what the CPU code can use.
+        "cpu_family_model": f"{cpu.get('cpu family', '?')}/{cpu.get('model', '?')}",
+        "cpu_vectors": next((f for f in ("avx512f", "avx2", "avx", "sse4_2", "asimd") if f in flags), ""),
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "python": platform.python_version(),
