@@ -171,3 +171,26 @@ def test_a_damaged_library_in_the_cache_is_built_again(tmp_path, monkeypatch):
 def test_a_compile_error_shows_the_compilers_message():
     with pytest.raises(RuntimeError, match="compiling the native kernel failed"):
         native.compile_kernel("this is not C++")
+
+
+@needs_compiler
+def test_integer_shifts_follow_xla_beyond_the_word():
+    # XLA's shifts by 32 or more give zero (or the sign), where C's are undefined; right shifts
+    # are logical or arithmetic whatever the type. The amounts are data here, not constants.
+    x = jnp.asarray(np.array([1, -8, 12345, -1, 2**31 - 1, 7], np.int32)).astype(jnp.float32)
+    amount = jnp.asarray([0.0, 3.0, 31.0, 32.0, 40.0, 5.0])
+
+    def fn(v, a):
+        i, u, n = v.astype(jnp.int32), jax.lax.bitcast_convert_type(v.astype(jnp.int32), jnp.uint32), a.astype(jnp.uint32)
+        shifted = [
+            jax.lax.shift_left(i, n.astype(jnp.int32)),
+            jax.lax.shift_right_logical(i, n.astype(jnp.int32)),
+            jax.lax.shift_right_arithmetic(i, n.astype(jnp.int32)),
+            jax.lax.bitcast_convert_type(jax.lax.shift_right_logical(u, n), jnp.int32),
+        ]
+        return [(s & 0xFFFF).astype(jnp.float32) for s in shifted] + [(s >> 16).astype(jnp.float32) for s in shifted]
+
+    got = native.elementwise(fn, 2)(x, amount)
+    want = jax.jit(fn)(x, amount)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))

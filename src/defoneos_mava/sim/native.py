@@ -67,7 +67,7 @@ def _cpu_flags() -> str:
 
 # Drones per vector: one AVX-512 register of float32 where the CPU has them, else two AVX2
 # ones (or four NEON ones); GCC splits a wider vector over the registers there are.
-LANES = 16 if " avx512f" in _cpu_flags() else 8
+LANES = 16 if "avx512f" in _cpu_flags().split() else 8
 # Blocks whose statements are interleaved: two gave 1.45x on this CPU's one core over one
 # block (a substep is a long dependent chain; two keep the core busy), three and four no more.
 GROUPS = 2
@@ -88,7 +88,8 @@ _ROWS = {(True, True): "drone", (True, False): "slot", (False, True): "world", (
 _CTYPE = {np.dtype("float32"): "f32v", np.dtype("bool"): "i32v", np.dtype("int32"): "i32v", np.dtype("uint32"): "u32v"}
 _BINARY = {"add": "+", "sub": "-", "mul": "*", "div": "/"}
 _COMPARE = {"gt": ">", "lt": "<", "ge": ">=", "le": "<=", "eq": "==", "ne": "!="}
-_BITWISE = {"and": "&", "or": "|", "xor": "^", "shift_left": "<<", "shift_right_logical": ">>"}
+_BITWISE = {"and": "&", "or": "|", "xor": "^"}
+_SHIFTS = ("shift_left", "shift_right_logical", "shift_right_arithmetic")
 # One C library call a lane, for what the physics does not use on its hot path (``exp`` and the
 # normal draws' ``log`` have vector versions in the prelude); every lane calls the same scalar
 # function, so no lane differs from another.
@@ -124,9 +125,18 @@ static inline f32v vabs(f32v x) { return (f32v)((i32v)x & 0x7fffffff); }
 // XLA's max and min propagate NaN; the vector max and min instructions return the second operand.
 static inline f32v vmax(f32v a, f32v b) { return a != a ? a : (a > b ? a : b); }
 static inline f32v vmin(f32v a, f32v b) { return a != a ? a : (a < b ? a : b); }
-static inline i32v imax(i32v a, i32v b) { return a > b ? a : b; }
-static inline i32v imin(i32v a, i32v b) { return a < b ? a : b; }
+template <class T> static inline T imax(T a, T b) { return a > b ? a : b; }
+template <class T> static inline T imin(T a, T b) { return a < b ? a : b; }
 static inline f32v vsign(f32v x) { return x > 0 ? F(1.0f) : (x < 0 ? F(-1.0f) : x); }
+// Float to integer as XLA converts: toward zero, saturating out of range, NaN to zero.
+static inline i32v float_to_i32(f32v x) {
+  const i32v t = __builtin_convertvector(x != x ? F(0.0f) : x, i32v);
+  return x >= 2147483648.0f ? I(2147483647) : (x < -2147483648.0f ? I(-2147483647 - 1) : t);
+}
+static inline u32v float_to_u32(f32v x) {
+  const u32v t = __builtin_convertvector(x != x || x < 0.0f ? F(0.0f) : vmin(x, F(4294967040.0f)), u32v);
+  return x >= 4294967296.0f ? U(4294967295u) : t;
+}
 #define LANEWISE(name, fn) \
   static inline f32v name(f32v x) { f32v r; for (int l = 0; l < L; ++l) r[l] = fn(x[l]); return r; }
 #define LANEWISE2(name, fn) \
@@ -319,15 +329,17 @@ class _Emitter:
         is_float = [np.dtype(v.aval.dtype) == np.float32 for v in eqn.invars]
         if name in ("pjit", "jit", "closed_call", "core_call", "custom_jvp_call", "custom_vjp_call", "remat"):
             sub = params.get("jaxpr") or params.get("call_jaxpr") or params.get("fun_jaxpr")
-            n_in = len(sub.jaxpr.invars) if isinstance(sub, jcore.ClosedJaxpr) else len(sub.invars)
-            args = x[len(x) - n_in:] if name == "custom_vjp_call" else x[:n_in]
-            return self.closed(sub, args) if isinstance(sub, jcore.ClosedJaxpr) else self.jaxpr(sub, [], args)
+            return self.closed(sub, x) if isinstance(sub, jcore.ClosedJaxpr) else self.jaxpr(sub, [], x)
         if name == "scan":
             return self.scan(eqn, x)
         if name in _IDENTITY:
             return list(x)
+        if name == "div" and not is_float[0]:  # C's integer division by zero traps; XLA's gives -1
+            raise NotImplementedError("the native backend has no C++ for integer division")
         if name in _BINARY:
             return [self.declare(aval, f"{x[0]} {_BINARY[name]} {x[1]}")]
+        if name in _SHIFTS:
+            return [self.shift(aval, name, eqn.invars[1], x[0], x[1])]
         if name in _COMPARE:
             return [self.declare(aval, f"{x[0]} {_COMPARE[name]} {x[1]}")]
         if name in _BITWISE:
@@ -370,6 +382,21 @@ class _Emitter:
             return [x[0]]
         raise NotImplementedError(f"the native backend has no C++ for the primitive {name!r}")
 
+    def shift(self, aval, name: str, amount, x: str, y: str) -> str:
+        """XLA's shifts: by 32 or more, zero (or the sign bits for an arithmetic right shift),
+        where C's are undefined; a right shift is logical or arithmetic whatever the type."""
+        signed, unsigned = "i32v", "u32v"
+        if name == "shift_left":
+            shifted, fill = f"({x} << {y})", "0"
+        elif name == "shift_right_logical":
+            shifted, fill = f"({_ctype(aval)})(({unsigned}){x} >> ({unsigned}){y})", "0"
+        else:
+            shifted = f"({_ctype(aval)})(({signed}){x} >> ({signed}){y})"
+            fill = f"({_ctype(aval)})(({signed}){x} >> 31)"
+        if isinstance(amount, jcore.Literal) and 0 <= int(amount.val) < 32:
+            return self.declare(aval, shifted)  # the rotations of threefry: no guard needed
+        return self.declare(aval, f"(({unsigned}){y} < 32u) ? {shifted} : {fill}")
+
     def integer_pow(self, aval, x: str, y: int) -> str:
         """``x ** y`` by the same square-and-multiply steps as JAX's lowering."""
         if y == 0:
@@ -401,7 +428,9 @@ class _Emitter:
             return self.declare(aval, f"mask_to_float({x})" if new == np.float32 else f"({_ctype(aval)})({x} & 1)")
         if np.float32 not in (old, new):  # between int32 and uint32: the same bits
             return self.declare(aval, f"({_ctype(aval)}){x}")
-        return self.declare(aval, f"__builtin_convertvector({x}, {_ctype(aval)})")  # float to int truncates, as XLA's
+        if old == np.float32:
+            return self.declare(aval, f"float_to_{new.name[0]}32({x})")
+        return self.declare(aval, f"__builtin_convertvector({x}, f32v)")
 
     def scan(self, eqn: jcore.JaxprEqn, x: list[str]) -> list[str]:
         """A ``fori_loop``'s scan (no scanned inputs or outputs) as a C++ loop over the carry."""
