@@ -36,11 +36,12 @@ UNIT = np.concatenate([np.linspace(-0.99999994, 0.99999994, 4001), [-1.0, 1.0, 0
 @pytest.mark.parametrize(
     ("name", "fn", "x", "within"),
     [
-        # (multiplies and adds may fuse, in XLA's code and in the kernel: an ulp apart)
+        # (XLA's CPU code fuses multiplies and adds, the kernel rounds each: an ulp apart)
         ("arithmetic, selects and comparisons", lambda v: jnp.where(v > 1.5, v * 3.0 - 2.0, -v + 7.0), WIDE, 1),
         ("division (XLA's CPU code rounds it within an ulp, the kernel exactly)", lambda v: v / 7.0, WIDE, 1),
         ("max and min (NaN propagates)", lambda v: jnp.minimum(jnp.maximum(v, -3.0), jnp.float32(2.0)) + jnp.abs(v), WIDE, 0),
-        ("integer powers", lambda v: v**3 + v**-2, WIDE, 0),
+        ("integer powers", lambda v: v**5, WIDE, 0),
+        ("negative integer powers (a division)", lambda v: v**-2, WIDE, 1),
         ("floor, conversions to int and back", lambda v: jnp.floor(v) + (v.astype(jnp.int32) * 3).astype(jnp.float32), WIDE[np.isfinite(WIDE)], 0),
         ("square root and its reciprocal", lambda v: jnp.sqrt(jnp.abs(v)) + jax.lax.rsqrt(jnp.abs(v) + 1.0), WIDE, 1),
         ("exp (its own vector version)", jnp.exp, WIDE, 1),
@@ -194,3 +195,31 @@ def test_integer_shifts_follow_xla_beyond_the_word():
     want = jax.jit(fn)(x, amount)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+
+@needs_compiler
+def test_bools_and_the_inverse_error_function_outside_its_domain():
+    # Bools are held as -1 / 0 masks: their max, min and order must still be those of 1 and 0.
+    # erf_inv is NaN outside [-1, 1].
+    a = jnp.asarray([1.0, 1.0, -1.0, -1.0, 0.0, 2.0, -3.0])
+    b = jnp.asarray([1.0, -1.0, 1.0, -1.0, 0.0, 2.0, 5.0])
+
+    def fn(x, y):
+        p, q = x > 0, y > 0
+        bools = [jnp.maximum(p, q), jnp.minimum(p, q), p > q, p <= q]
+        return [v.astype(jnp.float32) for v in bools] + [jax.lax.erf_inv(x * 0.75 + y)]
+
+    for got, want in zip(native.elementwise(fn, 2)(a, b), jax.jit(fn)(a, b), strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
+
+
+@needs_compiler
+def test_operands_of_the_wrong_size_are_refused_before_the_kernel_reads_them():
+    config = sim.SimConfig(n_drones=3, backend="native")
+    params = sim.make_params(config, "strix")
+    state = jax.vmap(lambda _: sim.init_state(params, jnp.zeros((3, 3)).at[:, 2].set(-5.0)))(jnp.arange(8))
+    step = sim.make_batched_step(config)
+    with pytest.raises(ValueError, match=r"tick.key has shape \(1, 2\), not \(8, 2\)"):
+        step(params, state, jnp.zeros((8, 3, 4)), jax.random.split(jax.random.PRNGKey(0), 1))
+    with pytest.raises(ValueError, match=r"tick.command has shape \(1, 3, 4\)"):
+        step(params, state, jnp.zeros((1, 3, 4)), jax.random.split(jax.random.PRNGKey(0), 8))

@@ -15,11 +15,15 @@ jit and scan and which spreads the drones over XLA's intra-op threads. Collision
 
 Every drone runs the same instructions whatever its place in the batch: there is no scalar
 remainder loop (a partial last block repeats its last drone in the spare lanes and stores only
-the real ones), and nothing is reassociated (no fast-math), so a drone stepped alone is
-bit-equal to the same drone inside a batch, and a fresh process gives the same bits. It is not bit-equal
-to the XLA path (``exp`` from the C library, its own ``log`` in the inverse error function of
-the normal draws), so, as with the fused backend, ``tests/test_native.py`` holds it to the XLA
-path within float tolerance, and a run and its replay must use the same backend.
+the real ones), the two interleaved blocks run the same statements, and each operation rounds
+once (no fast-math, no fused multiply-adds), so a drone stepped alone is bit-equal to the same
+drone inside a batch, and a fresh process gives the same bits. (The kernel runs on XLA's
+threads, in their floating-point mode: subnormal results are flushed to zero.) It is not
+bit-equal to the XLA path (its own ``exp``, and ``log`` in the inverse error function of the
+normal draws, vector versions of Cephes', within an ulp or two of XLA's; XLA's CPU code fuses
+multiplies and adds and may round a division an ulp off), so, as with the fused backend,
+``tests/test_native.py`` holds it to the XLA path within float tolerance, and a run and its
+replay must use the same backend.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import jaxlib
 import numpy as np
 from jax.extend import core as jcore
 
@@ -71,11 +76,12 @@ LANES = 16 if "avx512f" in _cpu_flags().split() else 8
 # Blocks whose statements are interleaved: two gave 1.45x on this CPU's one core over one
 # block (a substep is a long dependent chain; two keep the core busy), three and four no more.
 GROUPS = 2
-# No fast-math: no reassociation, and IEEE's rules for NaN and infinity. Multiplies and adds
-# may fuse (as XLA's CPU code fuses them; 6 % faster here than without), which is the same for
-# every drone because every lane of every block runs the same vector instructions. -O3 was 7 %
-# slower than -O2 here, -O1 2.2x slower.
-FLAGS = ("-O2", "-march=native", "-std=c++17", "-fPIC", "-shared", "-ffp-contract=fast", "-fno-math-errno")
+# Every operation rounds once, as IEEE says: no fast-math (no reassociation; NaN and infinity
+# kept) and no fusing of multiplies and adds. Fused, the kernel ran 6 % faster here, but whether
+# GCC fuses a statement is its own choice, and it could choose differently for the two
+# interleaved blocks, where a drone's place in the batch decides its block. Integers wrap as
+# XLA's do (-fwrapv). -O3 was 7 % slower than -O2 here, -O1 2.2x slower.
+FLAGS = ("-O2", "-march=native", "-std=c++17", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno", "-fwrapv")
 CACHE_ENV = "DEFONEOS_NATIVE_CACHE"  # where the compiled kernels go (default: ~/.cache/defoneos-mava/native)
 
 # Where one lane finds its row of an operand: its drone over all worlds, its slot within its
@@ -99,7 +105,7 @@ _LANEWISE = {
     "sqrt": "__builtin_sqrtf",
 }
 _LANEWISE2 = {"atan2": "atan2f", "pow": "powf", "rem": "fmodf"}
-_IDENTITY = ("optimization_barrier", "copy", "copy_p", "reduce_precision", "reshard", "pvary", "mesh_cast", "sharding_constraint")  # no-ops on one value
+_IDENTITY = ("optimization_barrier", "copy", "copy_p", "reshard", "pvary", "mesh_cast", "sharding_constraint")  # no-ops on one value
 
 PRELUDE = r"""
 #include <algorithm>
@@ -109,6 +115,7 @@ PRELUDE = r"""
 #include <cstdint>
 #include <memory>
 #include <mutex>
+#include <string>
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -122,7 +129,9 @@ static inline i32v I(int32_t x) { return i32v{} + x; }
 static inline u32v U(uint32_t x) { return u32v{} + x; }
 static inline f32v mask_to_float(i32v m) { return __builtin_convertvector(m & 1, f32v); }
 static inline f32v vabs(f32v x) { return (f32v)((i32v)x & 0x7fffffff); }
-// XLA's max and min propagate NaN; the vector max and min instructions return the second operand.
+// XLA's max and min propagate NaN; the vector max and min instructions return the second
+// operand. (XLA's also order -0 below +0; here equal operands give the second. Ordering them
+// cost a fifth of the kernel's speed, and no physics value depends on the sign of a zero.)
 static inline f32v vmax(f32v a, f32v b) { return a != a ? a : (a > b ? a : b); }
 static inline f32v vmin(f32v a, f32v b) { return a != a ? a : (a < b ? a : b); }
 template <class T> static inline T imax(T a, T b) { return a > b ? a : b; }
@@ -194,7 +203,8 @@ static inline f32v verfinv(f32v x) {
                              -0.0076224613f, 0.00943887047f, 1.00167406f, 2.83297682f};
   f32v p = central ? F(a[0]) : F(b[0]);
   for (int i = 1; i < 9; ++i) p = (central ? F(a[i]) : F(b[i])) + p * t;
-  return vabs(x) == 1.0f ? x * __builtin_inff() : p * x;
+  const f32v y = vabs(x) == 1.0f ? x * __builtin_inff() : p * x;
+  return vabs(x) <= 1.0f ? y : F(__builtin_nanf(""));  // outside [-1, 1], and NaN: NaN
 }
 static inline u32v lane_index(const int64_t* rows) {
   u32v x;
@@ -231,18 +241,30 @@ struct Work {
   }
 };
 
+constexpr int64_t D = DRONES;  // drones a world
+
 static ffi::Error tick(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets) {
   if (args.size() != N_IN || rets.size() != N_OUT) return ffi::Error::InvalidArgument("defoneos native tick: wrong number of operands");
+  // Every operand's size, from the first's drone count and each one's rows (ROWS: 0 a row a
+  // drone, 1 a row a slot of a world, 2 a row a world, 3 one row), so that no load runs past one.
+  static const int ROWS[N_IN] = {ROWS_VALUES};
+  static const int64_t SIZES[N_IN] = {SIZE_VALUES}, OUT_SIZES[N_OUT] = {OUT_SIZE_VALUES};
   auto work = std::make_shared<Work>();
   for (int i = 0; i < N_IN; ++i) {
     auto b = args.get<ffi::AnyBuffer>(i);
     if (b.has_error()) return b.error();
+    const int64_t count = static_cast<int64_t>(b.value().element_count());
+    if (i == 0) work->n = count / SIZES[0];
+    const int64_t n = work->n, rows[4] = {n, D, n / D, 1};
+    if (b.value().element_type() != ffi::DataType::F32 || n % D != 0 || count != rows[ROWS[i]] * SIZES[i])
+      return ffi::Error::InvalidArgument("defoneos native tick: operand " + std::to_string(i) + " is not the size its layout needs");
     work->in[i] = static_cast<const float*>(b.value().untyped_data());
-    if (i == 0) work->n = static_cast<int64_t>(b.value().element_count()) / K_FIRST;
   }
   for (int j = 0; j < N_OUT; ++j) {
     auto r = rets.get<ffi::AnyBuffer>(j);
     if (r.has_error()) return r.error();
+    if (static_cast<int64_t>(r.value()->element_count()) != work->n * OUT_SIZES[j])
+      return ffi::Error::InvalidArgument("defoneos native tick: result " + std::to_string(j) + " is not the size of the state");
     work->out[j] = static_cast<float*>(r.value()->untyped_data());
   }
   work->chunks = (work->n + CHUNK * STRIDE - 1) / (CHUNK * STRIDE);
@@ -340,6 +362,9 @@ class _Emitter:
             return [self.declare(aval, f"{x[0]} {_BINARY[name]} {x[1]}")]
         if name in _SHIFTS:
             return [self.shift(aval, name, eqn.invars[1], x[0], x[1])]
+        is_bool = [np.dtype(v.aval.dtype) == np.bool_ for v in eqn.invars]
+        if name in _COMPARE and is_bool[0] and name not in ("eq", "ne"):  # as 1 and 0, not -1 and 0
+            return [self.declare(aval, f"({x[0]} & 1) {_COMPARE[name]} ({x[1]} & 1)")]
         if name in _COMPARE:
             return [self.declare(aval, f"{x[0]} {_COMPARE[name]} {x[1]}")]
         if name in _BITWISE:
@@ -348,6 +373,10 @@ class _Emitter:
             return [self.declare(aval, f"~{x[0]}")]
         if name == "neg":
             return [self.declare(aval, f"-{x[0]}")]
+        if name in ("max", "min") and is_bool[0]:
+            return [self.declare(aval, f"{x[0]} {'|' if name == 'max' else '&'} {x[1]}")]
+        if name == "reduce_precision" and (params["exponent_bits"], params["mantissa_bits"]) == (8, 23):
+            return list(x)  # float32's own precision
         if name in ("max", "min"):
             fn = ("v" if is_float[0] else "i") + name
             return [self.declare(aval, f"{fn}({x[0]}, {x[1]})")]
@@ -548,7 +577,10 @@ static void tick_block(const float* const* in, float* const* out, int64_t first,
     handler = (
         HANDLER.replace("N_IN", str(len(sizes_in)))
         .replace("N_OUT", str(len(sizes_out)))
-        .replace("K_FIRST", str(sizes_in[0][1]))
+        .replace("ROWS_VALUES", ", ".join(str(list(_ROWS.values()).index(rows)) for rows, _ in sizes_in))
+        .replace("OUT_SIZE_VALUES", ", ".join(str(size) for size in sizes_out))
+        .replace("SIZE_VALUES", ", ".join(str(size) for _, size in sizes_in))
+        .replace("DRONES", str(drones))
         .replace("CHUNK", str(CHUNK))
         .replace("STRIDE", str(GROUPS * LANES))
     )
@@ -613,7 +645,7 @@ def library_path(source: str) -> Path:
     """Where ``source``'s compiled kernel is kept: named by a hash of everything that makes it."""
     cxx = _compiler()
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False).stdout
-    key = "\0".join([source, cxx, version, *FLAGS, platform.machine(), _cpu_flags(), jax.ffi.include_dir()])
+    key = "\0".join([source, cxx, version, *FLAGS, platform.machine(), _cpu_flags(), jax.ffi.include_dir(), jaxlib.__version__])
     return _cache_dir() / f"tick-{hashlib.sha256(key.encode()).hexdigest()[:20]}.so"
 
 
@@ -643,7 +675,14 @@ def _register(source: str) -> str:
         handle = ctypes.cdll.LoadLibrary(str(library))
     except OSError:  # a damaged file in the cache: build it again
         library.unlink(missing_ok=True)
-        handle = ctypes.cdll.LoadLibrary(str(compile_kernel(source)))
+        try:
+            handle = ctypes.cdll.LoadLibrary(str(compile_kernel(source)))
+        except OSError as err:
+            raise UserError(
+                f"the native kernel was built but cannot be loaded from {library}: {err}",
+                field="backend",
+                fix=f"point {CACHE_ENV} at a directory where shared libraries may run, or use backend='jax'",
+            ) from None
     name = f"defoneos_native_{library.stem.removeprefix('tick-')}"
     jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handle.defoneos_native_tick), platform="cpu")
     _LOADED.append(handle)
@@ -690,6 +729,11 @@ def native_operands(params: SimParams, state: dict[str, jax.Array], commands: ja
     operands["tick", "dt"] = world_operand(params.dt)
     env = params.environment
     operands |= {("environment", f.name): world_operand(getattr(env, f.name)) for f in dataclasses.fields(EnvironmentParams)}
+    worlds, drones = state["pos"].shape[:2]
+    for (group, name), (array, op) in operands.items():
+        lead = (worlds,) * op.batched + (drones,) * op.per_drone
+        if tuple(array.shape) != lead + op.shape:
+            raise ValueError(f"native tick: {group}.{name} has shape {tuple(array.shape)}, not {lead + op.shape} ({worlds} worlds of {drones} drones)")
     return operands
 
 
