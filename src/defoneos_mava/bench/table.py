@@ -14,7 +14,10 @@ END = "<!-- end of generated benchmark tables -->"
 def _heading(result: dict, title: str, detail: str) -> list[str]:
     """The table's title and the line naming the machine, the library and the commit."""
     env = result["environment"]
-    device = env["device_kind"] if env["platform"] == "gpu" else f"{env['cpu_model']} ({env['cpu_count']} cores)"
+    cpu = env["cpu_model"]
+    if "cpu_vectors" in env:  # family/model and the widest vector unit: recorded from 53da09f on
+        cpu += f", family/model {env['cpu_family_model']}, {env['cpu_vectors']}"
+    device = env["device_kind"] if env["platform"] == "gpu" else f"{cpu} ({env['cpu_count']} cores)"
     return [f"### {title}", "", f"{device}; jax {env['jax']}; commit `{result['commit']}`; {detail}", ""]
 
 
