@@ -7,7 +7,7 @@ and writing its outputs back, and copies a producer with several consumers into 
 kernel per block of drones; Pallas has no CPU compiler. So here one drone's tick is traced on
 its scalar components (``drone_tick``: the slow disturbances with ``environment``'s own
 arithmetic and the drone's own elements of the world's random draws, ``threefry``, then the
-fused kernel's body, ``fused.substeps_of``), and every equation of that jaxpr becomes one C++
+fused kernel's body, ``kernels.substeps_of``), and every equation of that jaxpr becomes one C++
 statement on GCC vector-extension values that hold ``LANES`` drones each. A C++ compiler builds
 it once per configuration and layout (cached on disk, keyed by a hash of the source, the
 compiler and the CPU) into an XLA FFI handler, which XLA calls like any other operation inside
@@ -53,7 +53,7 @@ from . import controller as ctl
 from . import threefry
 from .airframe import AirframeParams
 from .environment import DisturbanceNoise, EnvironmentParams, apply_disturbances
-from .fused import _DISTURBANCES, _check_splittable, _moving_state, _operand, _Operand, _soa, _state_fields, _vehicle_operands, substeps_of
+from .kernels import DISTURBANCES, Operand, check_splittable, moving_state, operand, soa, state_fields, substeps_of, vehicle_operands
 from .math3d import Vec
 from .simulator import SimConfig, SimParams, finish_tick, jax_integrator, part
 from .state import DroneState
@@ -513,14 +513,14 @@ class _Layout:
     """What the kernel is compiled for: the operands (in the order the call passes them) and
     the moving state's fields (the first operands, and the results, in order)."""
 
-    operands: tuple[tuple[tuple[str, str], _Operand], ...]
+    operands: tuple[tuple[tuple[str, str], Operand], ...]
     state: tuple[str, ...]
 
 
 def drone_tick(config: SimConfig, integrate, values: dict, slot: jax.Array) -> dict:
-    """One drone's tick up to the collisions, from its operands (``_soa`` components by
+    """One drone's tick up to the collisions, from its operands (``soa`` components by
     (group, field)) and its index within its world: the slow disturbances from the drone's own
-    elements of the world's draws (``threefry``), then the substeps (``fused.substeps_of``).
+    elements of the world's draws (``threefry``), then the substeps (``kernels.substeps_of``).
     The new state by name."""
     env = EnvironmentParams(**{f.name: values["environment", f.name] for f in dataclasses.fields(EnvironmentParams)})
     key = tuple(jax.lax.bitcast_convert_type(k, jnp.uint32) for k in values["tick", "key"])
@@ -531,9 +531,9 @@ def drone_tick(config: SimConfig, integrate, values: dict, slot: jax.Array) -> d
 
     before = DroneState(**{f.name: values.get(("state", f.name)) for f in dataclasses.fields(DroneState)})
     after = apply_disturbances(env, before, DisturbanceNoise(draw(gust_key), draw(gyro_key), draw(accel_key)), values["tick", "dt"])
-    substep_values = {k: v for k, v in values.items() if k[0] != "environment" and k[1] not in (*_DISTURBANCES, "key")}
+    substep_values = {k: v for k, v in values.items() if k[0] != "environment" and k[1] not in (*DISTURBANCES, "key")}
     substep_values |= {("tick", "gust"): after.gust, ("tick", "wind_mean"): env.wind_mean, ("tick", "air_density"): env.air_density}
-    return {**substeps_of(config, integrate, substep_values), **{name: getattr(after, name) for name in _DISTURBANCES}}
+    return {**substeps_of(config, integrate, substep_values), **{name: getattr(after, name) for name in DISTURBANCES}}
 
 
 def _program(closed: jcore.ClosedJaxpr, sizes_in: Sequence[tuple[str, int]], sizes_out: Sequence[int], drones: int, slot: bool) -> str:
@@ -594,7 +594,7 @@ def kernel_source(config: SimConfig, layout: _Layout) -> str:
 
     def per_drone(slot, *flat):
         it = iter(flat)
-        values = {key: _soa(op.shape, [next(it) for _ in range(op.size)]) for key, op in layout.operands}
+        values = {key: soa(op.shape, [next(it) for _ in range(op.size)]) for key, op in layout.operands}
         out = drone_tick(config, integrate, values, slot)
         return [c for name in layout.state for c in (out[name] if isinstance(out[name], Vec) else [out[name]])]
 
@@ -698,9 +698,9 @@ _LOADED: list[ctypes.CDLL] = []
 
 
 def _state(s: DroneState) -> dict[str, jax.Array]:
-    """Every per-drone field the kernel reads and writes, by name (``fused._moving_state`` and
+    """Every per-drone field the kernel reads and writes, by name (``kernels.moving_state`` and
     the slow disturbances)."""
-    return {**_moving_state(s), **{name: getattr(s, name) for name in _DISTURBANCES}}
+    return {**moving_state(s), **{name: getattr(s, name) for name in DISTURBANCES}}
 
 
 def _key_words(keys: jax.Array) -> jax.Array:
@@ -718,14 +718,14 @@ def _key_words(keys: jax.Array) -> jax.Array:
 def native_operands(params: SimParams, state: dict[str, jax.Array], commands: jax.Array, keys: jax.Array, params_batched: bool) -> dict:
     """Every array the kernel reads, with where each drone finds its row: (group, field) ->
     (array, layout). The state (``_state``) comes first, in the order the kernel writes it."""
-    _check_splittable(params.airframe, AirframeParams.VECTOR_FIELDS, params_batched)
-    _check_splittable(params.controller, ctl.ControllerParams.VECTOR_FIELDS, params_batched)
-    world_operand = lambda array: (array, _operand(array, per_drone=False, batched=params_batched))
-    operands = {("state", name): (array, _operand(array, per_drone=True, batched=True)) for name, array in state.items()}
-    operands |= _vehicle_operands(params, params_batched)
-    operands["tick", "command"] = commands, _operand(commands, per_drone=True, batched=True)
+    check_splittable(params.airframe, AirframeParams.VECTOR_FIELDS, params_batched)
+    check_splittable(params.controller, ctl.ControllerParams.VECTOR_FIELDS, params_batched)
+    world_operand = lambda array: (array, operand(array, per_drone=False, batched=params_batched))
+    operands = {("state", name): (array, operand(array, per_drone=True, batched=True)) for name, array in state.items()}
+    operands |= vehicle_operands(params, params_batched)
+    operands["tick", "command"] = commands, operand(commands, per_drone=True, batched=True)
     words = jax.lax.bitcast_convert_type(_key_words(keys), jnp.float32)  # every operand is float32
-    operands["tick", "key"] = words, _operand(words, per_drone=False, batched=True)
+    operands["tick", "key"] = words, operand(words, per_drone=False, batched=True)
     operands["tick", "dt"] = world_operand(params.dt)
     env = params.environment
     operands |= {("environment", f.name): world_operand(getattr(env, f.name)) for f in dataclasses.fields(EnvironmentParams)}
@@ -764,7 +764,7 @@ def make_native_step(config: SimConfig, *, params_batched: bool = False):
             out = native_tick(config, operands, state)
         with part("unpack"):
             new = {k: o.reshape(state[k].shape) for k, o in zip(state, out, strict=True)}
-            states = replace(states, **_state_fields(new))
+            states = replace(states, **state_fields(new))
         with part("collisions"):
             return jax.vmap(lambda p, s: finish_tick(config, p, s), in_axes=(in_params, 0))(params, states)
 
