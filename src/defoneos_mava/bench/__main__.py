@@ -134,7 +134,7 @@ def run_physics(args: argparse.Namespace) -> dict:
                     rows.append(row)
                     _write_physics(args, rows)  # after every row, so a run cut off at its limit keeps what it measured
                     print(
-                        f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if backend in ('native', 'fused') else str(row['stage_barriers']):5s} "
+                        f"{backend:5s} unroll={str(unroll):5s} barriers={'-' if row['stage_barriers'] is None else str(row['stage_barriers']):5s} "
                         f"block={block if backend == 'fused' else '-':>4} warps={warps or '-'} devices={devices} drones/world={drones:3d} worlds={worlds:8d} "
                         f"in flight={drones * worlds:9d}  {row['drone_ticks_per_s']:.3e} drone-ticks/s "
                         f"(compile {row['compile_s']:.1f} s, finite={row['finite']})",
@@ -177,8 +177,8 @@ def over_mjx(rows: list[dict]) -> list[dict]:
         if j["backend"] not in ("jax", "native", "fused") or j["unroll"] or j.get("devices", 1) != 1:  # like with like: one device
             continue
         same_size = [r for r in rows if r["backend"] == "mjx" and (r["drones_per_world"], r["worlds"]) == (j["drones_per_world"], j["worlds"])]
-        # jax against the MJX build with the same stage barriers; the kernels (which have none) against the first
-        match = [r for r in same_size if j["backend"] in ("native", "fused") or r.get("stage_barriers") == j.get("stage_barriers")][:1]
+        # jax against the MJX build with the same stage barriers; the kernels (which have none: None) against the first
+        match = [r for r in same_size if j.get("stage_barriers") is None or r.get("stage_barriers") == j.get("stage_barriers")][:1]
         for r in match:
             ratios.append(
                 {

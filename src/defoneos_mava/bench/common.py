@@ -15,6 +15,8 @@ from typing import Any
 
 import jax
 
+from ..sim.native import cpu_flags, cpu_info
+
 
 def git_commit(root: Path) -> str:
     """The commit measured; DEFONEOS_COMMIT names it where the tree has no .git (device runs)."""
@@ -43,14 +45,7 @@ def machine_name() -> str:
 
 def environment_record() -> dict[str, Any]:
     dev = jax.devices()[0]
-    cpu: dict[str, str] = {}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            name, _, value = line.partition(":")
-            cpu.setdefault(name.strip(), value.strip())
-    except OSError:
-        pass
-    flags = (cpu.get("flags") or cpu.get("Features", "")).split()  # x86, Arm
+    cpu, flags = cpu_info(), cpu_flags().split()
     return {
         "device_kind": dev.device_kind,
         "platform": dev.platform,

@@ -140,7 +140,7 @@ def measure(row: Row, repeats: int, trace: bool = False) -> dict[str, Any]:
         "substeps": row.substeps,
         "unroll": row.unroll,
         "devices": row.devices,
-        "stage_barriers": None if row.backend in ("native", "fused") else sim.stage_barriers_on(row.config()),
+        "stage_barriers": None if row.backend in sim.KERNEL_BACKENDS else sim.stage_barriers_on(row.config()),
         "fused_block": row.block if fused else None,
         "fused_warps": (row.warps or 4) if fused else None,  # 4: Pallas' default
         "compile_s": round(compile_s, 3),

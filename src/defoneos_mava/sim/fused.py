@@ -24,13 +24,12 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
-from ..struct import replace
 from . import controller as ctl
 from .airframe import AirframeParams
 from .environment import advance_disturbances
-from .kernels import Operand, check_splittable, moving_state, operand, soa, state_fields, substeps_of, vehicle_operands
+from .kernels import Operand, check_splittable, finish_batch, moving_state, operand, soa, substeps_of, vehicle_operands
 from .math3d import Vec
-from .simulator import SimConfig, SimParams, finish_tick, jax_integrator, part
+from .simulator import SimConfig, SimParams, jax_integrator, part
 from .state import DroneState
 
 BLOCK = 128  # drones per kernel program (one per thread at 4 warps)
@@ -99,10 +98,6 @@ def make_fused_step(config: SimConfig, *, params_batched: bool = False, block: i
                 interpret=interpret,
                 compiler_params=compiler_params,
             )(*(jnp.asarray(operands[k][0], jnp.float32).reshape(-1) for k in keys_in))
-        with part("unpack"):
-            new = {k: o.reshape(moving[k].shape) for k, o in zip(state_names, out, strict=True)}
-            states = replace(states, **state_fields(new))
-        with part("collisions"):
-            return jax.vmap(lambda p, s: finish_tick(config, p, s), in_axes=(in_params, 0))(params, states)
+        return finish_batch(config, params, states, moving, out, params_batched)
 
     return step

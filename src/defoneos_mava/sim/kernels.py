@@ -15,10 +15,11 @@ import math
 import jax
 import jax.numpy as jnp
 
+from ..struct import replace
 from . import controller as ctl
 from .airframe import AirframeParams
 from .math3d import Vec
-from .simulator import SimConfig, SimParams, substep, substep_inputs
+from .simulator import SimConfig, SimParams, finish_tick, part, substep, substep_inputs
 from .state import ControllerState, DroneState
 
 # State the substeps never read or write: advanced once a tick, before them.
@@ -109,3 +110,13 @@ def substeps_of(config: SimConfig, integrate, v: dict) -> dict:
     s = DroneState(**state_fields({name: v["state", name] for name in names}), **dict.fromkeys(DISTURBANCES))
     s = jax.lax.fori_loop(0, config.substeps, lambda _, x: substep(config, integrate, q, x), s)
     return moving_state(s)
+
+
+def finish_batch(config: SimConfig, params: SimParams, states: DroneState, before: dict[str, jax.Array], flat: list[jax.Array], params_batched: bool) -> DroneState:
+    """A kernel's results (``flat``: each field of ``before``, the state by name it was given,
+    flattened, in that order) written back into ``states``, then every world's collisions."""
+    with part("unpack"):
+        new = {name: out.reshape(array.shape) for (name, array), out in zip(before.items(), flat, strict=True)}
+        states = replace(states, **state_fields(new))
+    with part("collisions"):
+        return jax.vmap(lambda p, s: finish_tick(config, p, s), in_axes=(0 if params_batched else None, 0))(params, states)

@@ -48,31 +48,37 @@ import numpy as np
 from jax.extend import core as jcore
 
 from ..errors import UserError
-from ..struct import replace
 from . import controller as ctl
 from . import threefry
 from .airframe import AirframeParams
 from .environment import DisturbanceNoise, EnvironmentParams, apply_disturbances
-from .kernels import DISTURBANCES, Operand, check_splittable, moving_state, operand, soa, state_fields, substeps_of, vehicle_operands
+from .kernels import DISTURBANCES, Operand, check_splittable, finish_batch, moving_state, operand, soa, substeps_of, vehicle_operands
 from .math3d import Vec
-from .simulator import SimConfig, SimParams, finish_tick, jax_integrator, part
+from .simulator import SimConfig, SimParams, jax_integrator, part
 from .state import DroneState
 
 
-def _cpu_flags() -> str:
-    """The CPU's feature flags (Linux), which ``-march=native`` compiles for."""
+def cpu_info() -> dict[str, str]:
+    """The first processor's fields in /proc/cpuinfo (Linux; empty elsewhere)."""
+    info: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
+            name, _, value = line.partition(":")
+            info.setdefault(name.strip(), value.strip())
     except OSError:
         pass
-    return platform.processor()
+    return info
+
+
+def cpu_flags() -> str:
+    """The CPU's feature flags (x86 or Arm), which ``-march=native`` compiles for."""
+    info = cpu_info()
+    return info.get("flags") or info.get("Features") or platform.processor()
 
 
 # Drones per vector: one AVX-512 register of float32 where the CPU has them, else two AVX2
 # ones (or four NEON ones); GCC splits a wider vector over the registers there are.
-LANES = 16 if "avx512f" in _cpu_flags().split() else 8
+LANES = 16 if "avx512f" in cpu_flags().split() else 8
 # Blocks whose statements are interleaved: two gave 1.45x on this CPU's one core over one
 # block (a substep is a long dependent chain; two keep the core busy), three and four no more.
 GROUPS = 2
@@ -645,7 +651,7 @@ def library_path(source: str) -> Path:
     """Where ``source``'s compiled kernel is kept: named by a hash of everything that makes it."""
     cxx = _compiler()
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False).stdout
-    key = "\0".join([source, cxx, version, *FLAGS, platform.machine(), _cpu_flags(), jax.ffi.include_dir(), jaxlib.__version__])
+    key = "\0".join([source, cxx, version, *FLAGS, platform.machine(), cpu_flags(), jax.ffi.include_dir(), jaxlib.__version__])
     return _cache_dir() / f"tick-{hashlib.sha256(key.encode()).hexdigest()[:20]}.so"
 
 
@@ -755,17 +761,12 @@ def make_native_step(config: SimConfig, *, params_batched: bool = False):
     native kernel."""
     if jax.default_backend() != "cpu":
         raise UserError(f"the native backend runs on the CPU, and JAX's default backend is {jax.default_backend()!r}", field="backend", fix="use backend='fused' on a GPU")
-    in_params = 0 if params_batched else None
 
     def step(params: SimParams, states: DroneState, commands: jax.Array, keys: jax.Array) -> DroneState:
         state = _state(states)
         operands = native_operands(params, state, commands, keys, params_batched)
         with part("substeps"):
             out = native_tick(config, operands, state)
-        with part("unpack"):
-            new = {k: o.reshape(state[k].shape) for k, o in zip(state, out, strict=True)}
-            states = replace(states, **state_fields(new))
-        with part("collisions"):
-            return jax.vmap(lambda p, s: finish_tick(config, p, s), in_axes=(in_params, 0))(params, states)
+        return finish_batch(config, params, states, state, out, params_batched)
 
     return step

@@ -31,6 +31,8 @@ from .state import ControllerState, DroneState, battery_dead, zeros_state
 ActionMode = Literal["velocity", "ctbr"]
 Backend = Literal["jax", "mjx", "fused", "native"]
 Integrator = Literal["euler", "rk4"]
+# The backends that step a whole batch in one kernel: no one-world step to vmap, no stage barriers.
+KERNEL_BACKENDS = ("native", "fused")
 
 MIN_PHYSICS_HZ = 200.0
 
@@ -200,7 +202,7 @@ def _cpu_by_default(choice: bool | None) -> bool:
 
 def stage_barriers_on(config: SimConfig) -> bool:
     """Whether this build puts barriers between the controller's stages (``SimConfig.stage_barriers``)."""
-    if config.backend in ("fused", "native"):
+    if config.backend in KERNEL_BACKENDS:
         return False
     return _cpu_by_default(config.stage_barriers)
 
@@ -367,10 +369,10 @@ def per_drone_column(fn: Callable, n_drones: int) -> Callable:
 def make_step(config: SimConfig, airframes: str | AirframeSpec | Sequence[str | AirframeSpec] | None = None) -> StepFn:
     """Build the tick function of one world for ``config``; batch it with ``jax.vmap``.
 
-    The mjx backend needs the airframes (its MJCF). The fused backend is batched by nature:
-    use ``make_batched_step``.
+    The mjx backend needs the airframes (its MJCF). The kernel backends (native, fused) are
+    batched by nature: use ``make_batched_step``.
     """
-    if config.backend in ("fused", "native"):
+    if config.backend in KERNEL_BACKENDS:
         raise UserError(f"the {config.backend} backend steps whole batches", field="backend", fix="use make_batched_step")
     if config.backend == "mjx":
         if airframes is None:
